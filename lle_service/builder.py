@@ -1,0 +1,127 @@
+"""Experiment (our schema) -> ``BackboneSACConfig`` (RLlib's fluent builder).
+
+This is the only place where schema fields meet RLlib names; every field of
+``Experiment`` used for training is mapped here, so the two cannot silently diverge.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from ray.tune.registry import register_env
+
+from lle_service.config import Experiment
+from lle_service.envs import make_env
+from rllib_models.sac_algorithm import BackboneSACConfig
+
+#: The name under which our env creator is registered with Ray (in every process that
+#: unpickles the config: ``register_env`` travels with the function).
+RLLIB_ENV_NAME = "lle_service_env"
+SUCCESS_RATE = "success_rate"
+
+
+def rllib_env_creator(env_config: dict[str, Any]):
+    """Build one env of the registry inside an env runner (RLlib passes an EnvContext)."""
+    return make_env(
+        env_config["name"], env_config.get("options") or {}, horizon=env_config.get("horizon")
+    )
+
+
+def _on_environment_created(*, env_runner, env, **kwargs) -> None:
+    """Per env-runner process setup: torch threads, and the seed of the vector env's
+    action space (uniform-random warm-up actions come from it; RLlib seeds the envs'
+    resets but not this space)."""
+    torch.set_num_threads(env_runner.config.torch_threads)
+    if env_runner.config.seed is not None:
+        env.action_space.seed(int(env_runner.config.seed + (env_runner.worker_index or 0)))
+
+
+def _on_episode_end(*, episode, env_runner, metrics_logger, **kwargs) -> None:
+    """Log the task's success flag of each finished episode, where the env reports one."""
+    info = episode.get_infos(-1)
+    if isinstance(info, dict) and "is_success" in info:
+        metrics_logger.log_value(
+            SUCCESS_RATE,
+            float(bool(info["is_success"])),
+            window=env_runner.config.metrics_num_episodes_for_smoothing,
+        )
+
+
+def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
+    """The full RLlib config of one experiment's training run."""
+    if experiment.method != "sac":  # the schema only admits implemented methods
+        raise ValueError(f"no builder for method {experiment.method!r}")
+    register_env(RLLIB_ENV_NAME, rllib_env_creator)
+    protocol, sac = experiment.protocol, experiment.sac
+    config = (
+        BackboneSACConfig()
+        .environment(
+            env=RLLIB_ENV_NAME,
+            env_config={
+                "name": experiment.env.name,
+                "options": dict(experiment.env.options),
+                "horizon": protocol.horizon,
+            },
+            # The policy acts in [-1, 1]; RLlib's connector rescales to the env's bounds.
+            normalize_actions=True,
+            clip_actions=False,
+        )
+        .env_runners(
+            num_env_runners=sac.num_env_runners,
+            num_envs_per_env_runner=sac.num_envs_per_env_runner,
+            num_cpus_per_env_runner=1,
+        )
+        .learners(num_learners=0)
+        .rl_module(
+            model_config={
+                "feature_dim": sac.feature_dim,
+                "encoder_hidden": list(sac.encoder_hidden),
+                "actor_hidden": list(sac.actor_hidden),
+                "critic_hidden": list(sac.critic_hidden),
+                "initial_alpha": sac.initial_alpha,
+            }
+        )
+        .training(
+            gamma=sac.gamma,
+            tau=sac.tau,
+            initial_alpha=sac.initial_alpha,
+            target_entropy=sac.target_entropy,
+            actor_lr=protocol.actor_lr,
+            critic_lr=protocol.critic_lr,
+            alpha_lr=protocol.alpha_lr,
+            train_batch_size_per_learner=protocol.batch_size,
+            num_steps_sampled_before_learning_starts=protocol.learning_starts,
+            train_every=protocol.train_every,
+            gradient_steps=protocol.gradient_steps,
+            policy_frequency=protocol.policy_frequency,
+            target_network_frequency=protocol.target_network_frequency,
+            buffer_capacity=sac.buffer_size,
+            autotune_alpha=sac.autotune_alpha,
+            n_step=1,
+        )
+        .reporting(
+            # One `Algorithm.train()` call (a progress line, a metrics row) per this
+            # many env steps; a protocol cycle is never split.
+            min_sample_timesteps_per_iteration=max(
+                experiment.tracking.log_every_env_steps, protocol.train_every
+            ),
+            min_time_s_per_iteration=0,
+            metrics_num_episodes_for_smoothing=experiment.eval.train_return_window,
+        )
+        .callbacks(
+            on_environment_created=_on_environment_created,
+            on_episode_end=_on_episode_end,
+        )
+        .debugging(seed=experiment.seed, log_level="ERROR")
+    )
+    config.torch_threads = sac.torch_threads  # read by _on_environment_created
+    return config
+
+
+def seed_everything(seed: int) -> None:
+    """Seed the driver process (RLlib seeds its env runners and learners itself)."""
+    np.random.seed(seed)
+    torch.manual_seed(seed)

@@ -1,0 +1,111 @@
+"""`EnvSpec`: one registered environment, and the checks shared by every family."""
+
+from __future__ import annotations
+
+import operator
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+from pydantic import BaseModel
+
+#: A factory builds the env from validated options, the effective horizon (None: the env's own
+#: default) and the constructor seed.
+EnvFactory = Callable[[BaseModel, "int | None", "int | None"], gym.Env]
+
+
+class UnknownEnvironmentError(KeyError, ValueError):
+    """No environment of that name is registered.
+
+    Subclasses both `KeyError` (it is a failed registry lookup) and `ValueError` (it is a bad
+    config value), so callers may catch either.
+    """
+
+    def __init__(self, name: str, known: list[str]):
+        self.name = name
+        self.known = list(known)
+        super().__init__(
+            f"unknown environment {name!r}; known environments: {', '.join(self.known)}"
+        )
+
+    def __str__(self) -> str:  # KeyError's __str__ would repr() the message
+        return str(self.args[0])
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A registered environment.
+
+    Attributes:
+        name: registry name, e.g. ``"Pendulum-v1"`` or ``"Lift"``.
+        family: ``"gymnasium"`` or ``"robosuite"``.
+        options_model: pydantic v2 model of the env's options (``extra="forbid"``, every field
+            has a default and a description).
+        default_horizon: steps until ``truncated=True`` when no horizon is given; ``None`` means
+            "the env's own registered TimeLimit" (gymnasium envs).
+        description: one line for humans (CLI listings, reports).
+        factory: builds the env; use :meth:`make` instead of calling it.
+    """
+
+    name: str
+    family: str
+    options_model: type[BaseModel]
+    default_horizon: int | None
+    description: str
+    factory: EnvFactory = field(repr=False, compare=False, kw_only=True)
+
+    def validate_options(self, options: Mapping[str, Any] | BaseModel | None = None) -> BaseModel:
+        """Return ``options`` as an instance of :attr:`options_model`.
+
+        Raises ``pydantic.ValidationError`` for unknown keys or bad values.
+        """
+        if options is None:
+            return self.options_model()
+        if isinstance(options, self.options_model):
+            return options
+        if isinstance(options, BaseModel):
+            return self.options_model.model_validate(options.model_dump())
+        if isinstance(options, Mapping):
+            return self.options_model.model_validate(dict(options))
+        raise TypeError(
+            f"options for {self.name!r} must be a mapping, a pydantic model or None, "
+            f"not {type(options).__name__}"
+        )
+
+    def make(
+        self,
+        options: Mapping[str, Any] | BaseModel | None = None,
+        *,
+        horizon: int | None = None,
+        seed: int | None = None,
+    ) -> gym.Env:
+        """Build the environment.
+
+        Args:
+            options: the env's options (dict or model); unknown keys raise ``ValidationError``.
+            horizon: steps until ``truncated=True``; ``None`` uses :attr:`default_horizon`
+                (for gymnasium envs: the registered TimeLimit).
+            seed: seeds the env (the first ``reset()`` without a seed uses it) and its
+                action and observation spaces.
+        """
+        validated = self.validate_options(options)
+        horizon = _check_positive_int("horizon", horizon, minimum=1)
+        seed = _check_positive_int("seed", seed, minimum=0)
+        if horizon is None:
+            horizon = self.default_horizon
+        return self.factory(validated, horizon, seed)
+
+
+def _check_positive_int(what: str, value: Any, *, minimum: int) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool):
+        raise TypeError(f"{what} must be an int or None, not bool")
+    try:
+        value = operator.index(value)
+    except TypeError:
+        raise TypeError(f"{what} must be an int or None, not {type(value).__name__}") from None
+    if value < minimum:
+        raise ValueError(f"{what} must be >= {minimum}, got {value}")
+    return value

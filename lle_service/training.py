@@ -1,0 +1,255 @@
+"""One training run end to end: Ray, the RLlib algorithm, evaluation, MLflow, checkpoint.
+
+``train(experiment)`` is what ``lle-service train`` runs (and, later, each Tune trial).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from lle_service.config import Experiment
+from lle_service.envs import make_env
+from lle_service.tracking import RunTracker, redact_uri, resolve_tracking_uri
+
+logger = logging.getLogger(__name__)
+
+#: Result keys (RLlib's) read each iteration, and the metric names we log them under.
+_ENV_RUNNER_METRICS = {
+    "episode_return_mean": "train/episode_return_mean",
+    "episode_len_mean": "train/episode_len_mean",
+    "num_episodes_lifetime": "train/num_episodes",
+    "success_rate": "train/success_rate",
+}
+_LEARNER_METRICS = (
+    "critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean",
+    "target_q_mean", "num_critic_updates", "num_target_updates", "num_skipped_updates",
+)
+
+
+@dataclass
+class TrainResult:
+    run_id: str | None
+    env_steps: int
+    num_updates: int
+    wall_s: float
+    env_steps_per_s: float
+    final_eval_return: float | None
+    checkpoint: str | None
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def evaluate(
+    module: Any, experiment: Experiment, episodes: int, seed: int
+) -> dict[str, float]:
+    """Roll out the deterministic policy tanh(mean) on a fresh env; mean return, length
+    and (where the env reports it) success rate over ``episodes`` episodes."""
+    from ray.rllib.core.columns import Columns
+
+    env = make_env(
+        experiment.env.name, experiment.env.options, horizon=experiment.protocol.horizon
+    )
+    low, high = env.action_space.low, env.action_space.high
+    returns, lengths, successes = [], [], []
+    try:
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=seed + episode)
+            done, ret, length, success = False, 0.0, 0, None
+            while not done:
+                with torch.no_grad():
+                    out = module.forward_inference({Columns.OBS: torch.as_tensor(obs[None])})
+                mean = out[Columns.ACTION_DIST_INPUTS][0, : low.shape[0]].numpy()
+                action = low + (np.tanh(mean) + 1.0) * 0.5 * (high - low)
+                obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
+                ret += float(reward)
+                length += 1
+                done = terminated or truncated
+                if "is_success" in info:
+                    success = float(bool(info["is_success"]))
+            returns.append(ret)
+            lengths.append(length)
+            if success is not None:
+                successes.append(success)
+    finally:
+        env.close()
+    result = {"eval/episode_return_mean": float(np.mean(returns)),
+              "eval/episode_return_std": float(np.std(returns)),
+              "eval/episode_len_mean": float(np.mean(lengths))}
+    if successes:
+        result["eval/success_rate"] = float(np.mean(successes))
+    return result
+
+
+def _format_duration(seconds: float) -> str:
+    seconds = int(max(0, seconds))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def _progress_line(
+    steps: int, total: int, ret: float | None, eval_ret: float | None, sps: float,
+    ups: float, eta_s: float,
+) -> str:
+    parts = [
+        f"[{100 * min(steps, total) / total:5.1f}%] env steps {steps:,}/{total:,}",
+        f"return {ret:9.2f}" if ret is not None else "return       n/a",
+    ]
+    if eval_ret is not None:
+        parts.append(f"eval {eval_ret:9.2f}")
+    parts += [f"{sps:6.1f} steps/s", f"{ups:6.1f} updates/s", f"ETA {_format_duration(eta_s)}"]
+    return " | ".join(parts)
+
+
+def init_ray(address: str | None = None) -> None:
+    """Connect to ``address`` (or RAY_ADDRESS), else start Ray in-process."""
+    import ray
+
+    if ray.is_initialized():
+        return
+    os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
+    address = address or os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, logging_level=logging.ERROR)
+    else:
+        ray.init(include_dashboard=False, logging_level=logging.ERROR)
+
+
+def train(
+    experiment: Experiment,
+    *,
+    tracking_uri: str | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[str], None] | None = print,
+) -> TrainResult:
+    """Train one experiment to ``stop.env_steps``; logs to MLflow unless disabled."""
+    from lle_service.builder import build_algorithm_config, seed_everything
+    from ray.rllib.utils.metrics import (
+        ENV_RUNNER_RESULTS,
+        LEARNER_RESULTS,
+        NUM_ENV_STEPS_SAMPLED_LIFETIME,
+    )
+    from rllib_models.sac_algorithm import NUM_UPDATES_LIFETIME
+
+    say = progress or (lambda _line: None)
+    torch.set_num_threads(experiment.sac.torch_threads)
+    seed_everything(experiment.seed)
+    config = build_algorithm_config(experiment)
+    init_ray(ray_address)
+
+    tracker = None
+    if experiment.tracking.enabled:
+        uri = resolve_tracking_uri(tracking_uri, experiment.tracking.uri)
+        tracker = RunTracker(
+            uri=uri,
+            experiment=experiment.tracking.experiment,
+            run_name=experiment.run_name,
+            params=experiment.model_dump(mode="json", exclude={"tracking": {"uri"}}),
+            tags={
+                "env": experiment.env.name,
+                "method": experiment.method,
+                "seed": str(experiment.seed),
+                "protocol": experiment.protocol.preset,
+                "tracking_uri": redact_uri(uri),
+                **experiment.tracking.tags,
+            },
+            resolved_yaml=experiment.resolved_yaml(),
+        )
+        say(f"MLflow run {tracker.run_id} in experiment "
+            f"'{experiment.tracking.experiment}' at {redact_uri(uri)}")
+
+    total = experiment.stop.env_steps
+    eval_every = experiment.eval.interval_env_steps
+    history: list[dict[str, float]] = []
+    t_start = time.perf_counter()
+    steps = updates = 0
+    last_eval_at = 0
+    eval_metrics: dict[str, float] = {}
+    checkpoint_path: str | None = None
+
+    def run() -> None:
+        nonlocal steps, updates, last_eval_at, eval_metrics, checkpoint_path
+        algo = config.build_algo()
+        try:
+            prev_t, prev_steps, prev_updates = time.perf_counter(), 0, 0
+            while steps < total:
+                result = algo.train()
+                now = time.perf_counter()
+                env_results = result.get(ENV_RUNNER_RESULTS, {})
+                steps = int(env_results.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, steps))
+                updates = int(result.get(NUM_UPDATES_LIFETIME, updates))
+                dt = max(now - prev_t, 1e-9)
+                sps = (steps - prev_steps) / dt
+                ups = (updates - prev_updates) / dt
+                prev_t, prev_steps, prev_updates = now, steps, updates
+                row: dict[str, float] = {
+                    "env_steps": steps, "updates": updates,
+                    "perf/env_steps_per_s": sps, "perf/updates_per_s": ups,
+                    "perf/wall_s": now - t_start,
+                }
+                for key, name in _ENV_RUNNER_METRICS.items():
+                    if key in env_results:
+                        row[name] = float(env_results[key])
+                learner = result.get(LEARNER_RESULTS, {}).get("default_policy", {})
+                for key in _LEARNER_METRICS:
+                    if key in learner:
+                        row[f"learner/{key}"] = float(learner[key])
+                if eval_every and steps - last_eval_at >= eval_every and steps < total:
+                    last_eval_at = steps
+                    eval_metrics = evaluate(algo.get_module(), experiment,
+                                            experiment.eval.episodes, experiment.seed + 10**6)
+                    row.update(eval_metrics)
+                budget = experiment.stop.time_budget_s
+                out_of_time = budget is not None and now - t_start >= budget
+                if (steps >= total or out_of_time) and experiment.eval.at_end:
+                    eval_metrics = evaluate(algo.get_module(), experiment,
+                                            experiment.eval.episodes, experiment.seed + 10**6)
+                    row.update(eval_metrics)
+                history.append(row)
+                if tracker:
+                    tracker.log_metrics(row, step=steps)
+                mean_sps = steps / max(now - t_start, 1e-9)
+                say(_progress_line(steps, total, row.get("train/episode_return_mean"),
+                                   eval_metrics.get("eval/episode_return_mean"),
+                                   sps, ups, (total - steps) / max(mean_sps, 1e-9)))
+                if out_of_time:
+                    say(f"time budget of {budget:.0f}s reached")
+                    break
+            checkpoint_path = _save_checkpoint(algo, experiment, tracker)
+        finally:
+            algo.stop()
+
+    if tracker:
+        with tracker:
+            run()
+            tracker.set_tags({"final_env_steps": steps})
+    else:
+        run()
+    wall = time.perf_counter() - t_start
+    return TrainResult(
+        run_id=tracker.run_id if tracker else None,
+        env_steps=steps,
+        num_updates=updates,
+        wall_s=wall,
+        env_steps_per_s=steps / max(wall, 1e-9),
+        final_eval_return=eval_metrics.get("eval/episode_return_mean"),
+        checkpoint=checkpoint_path,
+        history=history,
+    )
+
+
+def _save_checkpoint(algo: Any, experiment: Experiment, tracker: RunTracker | None) -> str:
+    name = experiment.run_name + (f"-{tracker.run_id[:8]}" if tracker else "")
+    path = (Path(experiment.tracking.checkpoint_dir) / name).resolve()
+    path.mkdir(parents=True, exist_ok=True)
+    algo.save_to_path(str(path))
+    if tracker and experiment.tracking.log_checkpoint:
+        tracker.log_artifacts(path, "checkpoint")
+    return str(path)

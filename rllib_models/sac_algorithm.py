@@ -1,0 +1,235 @@
+"""SAC on the shared backbone with the data path of DESIGN.md §7.
+
+``BackboneSAC.training_step`` samples env steps with RLlib's env runners, writes them into
+the array-backed ``TransitionRingBuffer``, samples the protocol's minibatches in one call
+and hands them to the learner as one ready batch
+(``learner_group.update(batch=..., minibatch_size=...)``): no ``EpisodeReplayBuffer`` and
+no per-transition episode objects on the hot path.
+
+One training step is one protocol cycle:
+
+* warm-up (once): ``learning_starts`` env steps with uniform-random actions, no updates;
+* then: ``train_every`` env steps with the current policy, followed by
+  ``gradient_steps`` SAC updates of ``batch_size`` each, then a weight sync to the env
+  runners. The default protocol is 1 step / 1 update; the robosuite protocol 2,500 / 1,000.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ray.rllib.algorithms.sac import SAC, SACConfig
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
+from ray.rllib.utils.metrics import (
+    ENV_RUNNER_RESULTS,
+    ENV_RUNNER_SAMPLING_TIMER,
+    LEARNER_RESULTS,
+    LEARNER_UPDATE_TIMER,
+    NUM_ENV_STEPS_SAMPLED_LIFETIME,
+    REPLAY_BUFFER_ADD_DATA_TIMER,
+    REPLAY_BUFFER_SAMPLE_TIMER,
+    SYNCH_WORKER_WEIGHTS_TIMER,
+    TIMERS,
+)
+
+from rllib_models.replay_buffer import TransitionRingBuffer
+from rllib_models.sac_learner import BackboneSACLearner
+from rllib_models.sac_module import SACBackboneRLModule
+
+NUM_UPDATES_LIFETIME = "num_sac_updates_lifetime"
+BUFFER_SIZE = "replay_buffer_size"
+
+
+class BackboneSACConfig(SACConfig):
+    """``SACConfig`` plus the protocol fields of the paper's table.
+
+    New ``training()`` arguments:
+        train_every: env steps collected per cycle.
+        gradient_steps: SAC updates per cycle.
+        policy_frequency: actor/alpha period in critic updates (with compensation).
+        target_network_frequency: Polyak period in critic updates.
+        buffer_capacity: transitions kept in the ring buffer.
+        autotune_alpha: learn alpha (else keep ``initial_alpha``).
+    ``num_steps_sampled_before_learning_starts`` is the random warm-up length.
+    """
+
+    def __init__(self, algo_class: type | None = None):
+        super().__init__(algo_class=algo_class or BackboneSAC)
+        self.train_every = 1
+        self.gradient_steps = 1
+        self.policy_frequency = 1
+        self.target_network_frequency = 1
+        self.buffer_capacity = 1_000_000
+        self.autotune_alpha = True
+        # torch intra-op threads in each env-runner process (set by a callback).
+        self.torch_threads = 1
+        # The stock EpisodeReplayBuffer is not created (our ring buffer replaces it).
+        self.replay_buffer_config = {
+            "type": "EpisodeReplayBuffer",
+            "capacity": 1,
+            "no_local_replay_buffer": True,
+        }
+        # RLlib's default target update (per update() call) is replaced by ours.
+        self.target_network_update_freq = 0
+
+    def training(
+        self,
+        *,
+        train_every: int | None = None,
+        gradient_steps: int | None = None,
+        policy_frequency: int | None = None,
+        target_network_frequency: int | None = None,
+        buffer_capacity: int | None = None,
+        autotune_alpha: bool | None = None,
+        **kwargs: Any,
+    ) -> "BackboneSACConfig":
+        super().training(**kwargs)
+        for name, value in (
+            ("train_every", train_every),
+            ("gradient_steps", gradient_steps),
+            ("policy_frequency", policy_frequency),
+            ("target_network_frequency", target_network_frequency),
+            ("buffer_capacity", buffer_capacity),
+            ("autotune_alpha", autotune_alpha),
+        ):
+            if value is not None:
+                setattr(self, name, value)
+        return self
+
+    def get_default_learner_class(self) -> type[BackboneSACLearner]:
+        return BackboneSACLearner
+
+    def get_default_rl_module_spec(self) -> RLModuleSpec:
+        return RLModuleSpec(module_class=SACBackboneRLModule)
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("train_every", "gradient_steps", "policy_frequency",
+                     "target_network_frequency", "buffer_capacity"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+class BackboneSAC(SAC):
+    @classmethod
+    def get_default_config(cls) -> BackboneSACConfig:
+        return BackboneSACConfig()
+
+    def setup(self, config: BackboneSACConfig) -> None:
+        super().setup(config)
+        obs_space, action_space = self._spaces()
+        if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
+            raise ValueError(
+                "SAC needs a bounded Box action space (its tanh policy is rescaled to the "
+                f"bounds); got low={action_space.low}, high={action_space.high}"
+            )
+        self._action_low = action_space.low.astype(np.float32)
+        self._action_high = action_space.high.astype(np.float32)
+        self.replay = TransitionRingBuffer(
+            capacity=config.buffer_capacity,
+            obs_dim=int(np.prod(obs_space.shape)),
+            action_dim=int(np.prod(action_space.shape)),
+            seed=config.seed,
+        )
+        self._num_updates = 0
+
+    def _spaces(self):
+        if self.env_runner is not None:
+            spaces = self.env_runner.get_spaces()
+        else:
+            spaces = self.env_runner_group.foreach_env_runner(
+                lambda er: er.get_spaces(), remote_worker_ids=[1], local_env_runner=False
+            )[0]
+        return spaces[DEFAULT_MODULE_ID]
+
+    def _sample(self, num_steps: int, random_actions: bool) -> int:
+        """Collect about ``num_steps`` env steps into the ring buffer; returns how many."""
+        group = self.env_runner_group
+        with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
+            if group.num_remote_workers() == 0:
+                runner = group.local_env_runner
+                episodes = runner.sample(num_timesteps=num_steps, random_actions=random_actions)
+                runner_metrics = [runner.get_metrics()]
+            else:
+                per_runner = math.ceil(num_steps / group.num_remote_workers())
+                results = group.foreach_env_runner(
+                    lambda er: (
+                        er.sample(num_timesteps=per_runner, random_actions=random_actions),
+                        er.get_metrics(),
+                    ),
+                    local_env_runner=False,
+                    timeout_seconds=self.config.sample_timeout_s,
+                )
+                episodes = [e for sampled, _ in results for e in sampled]
+                runner_metrics = [m for _, m in results]
+        self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
+        with self.metrics.log_time((TIMERS, REPLAY_BUFFER_ADD_DATA_TIMER)):
+            bounds = (self._action_low, self._action_high) if random_actions else (None, None)
+            return self.replay.add_episodes(episodes, *bounds)
+
+    def _train_batch(self, num_items: int) -> MultiAgentBatch:
+        sampled = self.replay.sample(num_items)
+        columns = SampleBatch(
+            {
+                Columns.OBS: sampled.obs,
+                Columns.ACTIONS: sampled.actions,
+                Columns.REWARDS: sampled.rewards,
+                Columns.NEXT_OBS: sampled.next_obs,
+                Columns.TERMINATEDS: sampled.terminateds,
+            }
+        )
+        return MultiAgentBatch({DEFAULT_MODULE_ID: columns}, env_steps=num_items)
+
+    def training_step(self) -> None:
+        config: BackboneSACConfig = self.config
+        warmup_left = config.num_steps_sampled_before_learning_starts - self.replay.num_added
+        if warmup_left > 0:
+            self._sample(warmup_left, random_actions=True)
+            self.metrics.log_value(BUFFER_SIZE, len(self.replay), window=1)
+            return
+
+        self._sample(config.train_every, random_actions=False)
+
+        with self.metrics.log_time((TIMERS, REPLAY_BUFFER_SAMPLE_TIMER)):
+            batch = self._train_batch(config.gradient_steps * config.train_batch_size_per_learner)
+        with self.metrics.log_time((TIMERS, LEARNER_UPDATE_TIMER)):
+            learner_results = self.learner_group.update(
+                batch=batch,
+                minibatch_size=config.train_batch_size_per_learner,
+                num_epochs=1,
+                shuffle_batch_per_epoch=False,
+                timesteps={
+                    NUM_ENV_STEPS_SAMPLED_LIFETIME: self.metrics.peek(
+                        (ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME), default=0
+                    )
+                },
+            )
+        self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
+        self._num_updates += config.gradient_steps
+        self.metrics.log_value(NUM_UPDATES_LIFETIME, self._num_updates, reduce="max")
+        self.metrics.log_value(BUFFER_SIZE, len(self.replay), window=1)
+
+        with self.metrics.log_time((TIMERS, SYNCH_WORKER_WEIGHTS_TIMER)):
+            self.env_runner_group.sync_weights(
+                from_worker_or_learner_group=self.learner_group,
+                inference_only=True,
+            )
+
+    def get_state(self, *args, **kwargs) -> dict:
+        state = super().get_state(*args, **kwargs)
+        state["num_sac_updates"] = self._num_updates
+        if self.config.get("store_buffer_in_checkpoints"):
+            state["transition_buffer"] = self.replay.get_state()
+        return state
+
+    def set_state(self, state: dict) -> None:
+        super().set_state(state)
+        self._num_updates = state.get("num_sac_updates", self._num_updates)
+        if "transition_buffer" in state:
+            self.replay.set_state(state["transition_buffer"])

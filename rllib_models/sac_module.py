@@ -1,0 +1,173 @@
+"""The shared SAC backbone as an RLlib RLModule (DESIGN.md §4).
+
+    obs x [B, D] -> reward encoder e_r: D -> 256 -> d  ->  f(s) [B, d]
+    actor head:   f(s).detach()      -> 256 -> 256 -> (mean, log_std) [B, 2A]
+    critic heads: [f(s), a] [B, d+A] -> 256 -> 256 -> Q [B]          (twin)
+
+The encoder is shared by the actor and both critics and is trained by the critic loss
+only; the actor sees its features detached (the SAC-AE / CURL / DrQ convention). The
+target networks are a Polyak copy of the encoder and the critics. Unlike RLlib's default
+SAC module (a two-stream Q encoder plus a 256x256 fusion net, ~8x the parameters), the Q
+head takes [f(s), a] directly, as in CleanRL.
+
+The env runners hold an inference-only copy: the encoder and the actor head, nothing else.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import torch
+from torch import nn
+
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.distribution.torch.torch_distribution import (
+    TorchDeterministic,
+    TorchSquashedGaussian,
+)
+from ray.rllib.core.learner.utils import make_target_network
+from ray.rllib.core.rl_module.apis import InferenceOnlyAPI, QNetAPI, TargetNetworkAPI
+from ray.rllib.core.rl_module.torch.torch_rl_module import TorchRLModule
+
+from rllib_models.sac_losses import bounded_log_std
+
+DEFAULT_MODEL_CONFIG: dict[str, Any] = {
+    "feature_dim": 128,
+    "encoder_hidden": [256],
+    "actor_hidden": [256, 256],
+    "critic_hidden": [256, 256],
+    "initial_alpha": 0.2,
+}
+
+
+def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
+    """Linear -> ReLU stack: in_dim -> hidden... -> out_dim (no output activation)."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class SquashedGaussian(TorchSquashedGaussian):
+    """RLlib's tanh-Gaussian over [-1, 1], with a correct deterministic action.
+
+    Workaround: RLlib 2.60's ``TorchSquashedGaussian.to_deterministic`` returns the
+    *pre-squash* mean, so a deterministic (evaluation) action is not tanh(mean) and the
+    env runner's unsquash connector then clips it. The SAC policy's mode is tanh(mean).
+    """
+
+    def to_deterministic(self) -> TorchDeterministic:
+        return TorchDeterministic(loc=self._squash(self.loc))
+
+
+class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNetAPI):
+    """Reward encoder + actor head + twin critic heads + their Polyak targets + log(alpha).
+
+    ``model_config`` keys: see ``DEFAULT_MODEL_CONFIG``. Subclasses that change the state
+    representation (SAC-LLE's fusion) override ``features`` and ``target_features``.
+    """
+
+    def setup(self) -> None:
+        cfg = {**DEFAULT_MODEL_CONFIG, **(self.model_config or {})}
+        if not isinstance(self.action_space, gym.spaces.Box):
+            raise ValueError(
+                f"SACBackboneRLModule needs a Box action space, got {self.action_space}"
+            )
+        self.obs_dim = int(math.prod(self.observation_space.shape))
+        self.action_dim = int(math.prod(self.action_space.shape))
+        d = int(cfg["feature_dim"])
+        self.encoder = mlp(self.obs_dim, list(cfg["encoder_hidden"]), d)
+        self.actor = mlp(d, list(cfg["actor_hidden"]), 2 * self.action_dim)
+        if not self.inference_only:
+            self.q1 = mlp(d + self.action_dim, list(cfg["critic_hidden"]), 1)
+            self.q2 = mlp(d + self.action_dim, list(cfg["critic_hidden"]), 1)
+            self.log_alpha = nn.Parameter(
+                torch.tensor(math.log(float(cfg["initial_alpha"])), dtype=torch.float32)
+            )
+
+    # ---- representation --------------------------------------------------------------
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """f(s) [B, d] from obs [B, D]."""
+        return self.encoder(obs)
+
+    def target_features(self, obs: torch.Tensor) -> torch.Tensor:
+        """The target networks' f'(s) [B, d]."""
+        return self.target_encoder(obs)
+
+    # ---- heads -----------------------------------------------------------------------
+
+    def policy(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, log_std) [B, A] each, log_std bounded to [-5, 2]."""
+        mean, raw_log_std = self.actor(features).chunk(2, dim=-1)
+        return mean, bounded_log_std(raw_log_std)
+
+    def q_values(
+        self, features: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Twin Q [B] each on [f(s), a]."""
+        x = torch.cat([features, actions], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+    def target_q_min(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """min_k Q'_k(f'(s), a) [B] through the target encoder and critics."""
+        x = torch.cat([self.target_features(obs), actions], dim=-1)
+        return torch.min(self.target_q1(x), self.target_q2(x)).squeeze(-1)
+
+    def critic_parameters(self) -> list[nn.Parameter]:
+        """What the critic loss trains: the encoder (shared representation) and Q heads."""
+        return [*self.encoder.parameters(), *self.q1.parameters(), *self.q2.parameters()]
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        return list(self.actor.parameters())
+
+    def q_head_parameters(self) -> list[nn.Parameter]:
+        return [*self.q1.parameters(), *self.q2.parameters()]
+
+    # ---- RLModule forward passes -------------------------------------------------------
+
+    def _forward(self, batch: dict[str, Any], **kwargs) -> dict[str, Any]:
+        mean, log_std = self.policy(self.features(batch[Columns.OBS]))
+        return {Columns.ACTION_DIST_INPUTS: torch.cat([mean, log_std], dim=-1)}
+
+    def _forward_train(self, batch: dict[str, Any], **kwargs) -> dict[str, Any]:
+        # The learner computes the SAC step from the heads directly (see
+        # BackboneSACLearner._sac_step); this exists for RLlib's generic callers.
+        return self._forward(batch)
+
+    def get_exploration_action_dist_cls(self) -> type[SquashedGaussian]:
+        return SquashedGaussian
+
+    def get_inference_action_dist_cls(self) -> type[SquashedGaussian]:
+        return SquashedGaussian
+
+    def get_train_action_dist_cls(self) -> type[SquashedGaussian]:
+        return SquashedGaussian
+
+    # ---- RLlib APIs ------------------------------------------------------------------
+
+    def get_non_inference_attributes(self) -> list[str]:
+        return ["q1", "q2", "log_alpha", "target_encoder", "target_q1", "target_q2"]
+
+    def make_target_networks(self) -> None:
+        self.target_encoder = make_target_network(self.encoder)
+        self.target_q1 = make_target_network(self.q1)
+        self.target_q2 = make_target_network(self.q2)
+
+    def get_target_network_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
+        return [
+            (self.encoder, self.target_encoder),
+            (self.q1, self.target_q1),
+            (self.q2, self.target_q2),
+        ]
+
+    def forward_target(self, batch: dict[str, Any], **kwargs) -> torch.Tensor:
+        return self.target_q_min(batch[Columns.OBS], batch[Columns.ACTIONS])
+
+    def compute_q_values(self, batch: dict[str, Any], **kwargs) -> torch.Tensor:
+        q1, q2 = self.q_values(self.features(batch[Columns.OBS]), batch[Columns.ACTIONS])
+        return torch.min(q1, q2)

@@ -1,0 +1,389 @@
+"""Tests of the environment registry (lle_service.envs, DESIGN.md §6).
+
+Real environments throughout (robosuite Lift included; ~1-2 s per Lift construction).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pydantic
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from lle_service.envs import (
+    ENV_REGISTRY,
+    EnvSpec,
+    UnknownEnvironmentError,
+    describe_env,
+    get_env_spec,
+    known_env_names,
+    make_env,
+)
+
+GYM_ENVS = ["Pendulum-v1", "InvertedPendulum-v5", "HalfCheetah-v5"]
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# check_env warnings that are not ours to fix: gymnasium.make wraps its envs (TimeLimit, ...), and
+# Pendulum / InvertedPendulum declare their stock torque ranges ([-2, 2], [-3, 3]), which check_env
+# would like normalised; RLlib rescales actions itself, so we keep the stock envs' semantics.
+_WRAPPED_NOTICE = "is different from the unwrapped version"
+_ACTION_RANGE_NOTICE = "we recommend using a symmetric and normalized space"
+
+
+def _check_env_warnings(env) -> list[str]:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env, skip_render_check=True)
+    return [str(w.message) for w in caught]
+
+
+def _assert_obs_ok(env, obs):
+    assert isinstance(obs, np.ndarray)
+    assert obs.dtype == np.float32
+    assert obs.shape == env.observation_space.shape
+    assert env.observation_space.contains(obs), obs
+
+
+def _assert_spaces_ok(env):
+    for space in (env.observation_space, env.action_space):
+        assert isinstance(space, gym.spaces.Box)
+        assert space.dtype == np.float32
+        assert len(space.shape) == 1
+
+
+@pytest.fixture(scope="module")
+def lift():
+    env = make_env("Lift", seed=0)
+    yield env
+    env.close()
+
+
+# ---------------------------------------------------------------- registry
+
+
+def test_registry_contents_and_specs():
+    assert set(GYM_ENVS + ["Lift"]) <= set(known_env_names())
+    assert known_env_names() == list(ENV_REGISTRY)
+    for name, spec in ENV_REGISTRY.items():
+        assert isinstance(spec, EnvSpec) and spec.name == name
+        assert spec.family in ("gymnasium", "robosuite")
+        assert spec.description
+        model = spec.options_model
+        assert issubclass(model, pydantic.BaseModel)
+        assert model.model_config.get("extra") == "forbid"
+        model()  # every field has a default
+        for field_name, field in model.model_fields.items():
+            assert field.description, f"{name}: option {field_name!r} is undocumented"
+        if spec.family == "gymnasium":
+            assert spec.default_horizon is None
+        else:
+            assert spec.default_horizon == 1000
+    lift_fields = get_env_spec("Lift").options_model.model_fields
+    assert {"robot", "obs_keys", "reward_shaping", "control_freq"} <= set(lift_fields)
+    defaults = get_env_spec("Lift").options_model()
+    assert defaults.robot == "Panda"
+    assert defaults.obs_keys == ["object-state", "robot0_proprio-state"]
+    assert defaults.reward_shaping is True and defaults.control_freq == 20
+
+
+def test_unknown_name_lists_known_names():
+    with pytest.raises(UnknownEnvironmentError) as excinfo:
+        get_env_spec("NoSuchEnv-v0")
+    err = excinfo.value
+    assert isinstance(err, KeyError) and isinstance(err, ValueError)
+    message = str(err)
+    assert "NoSuchEnv-v0" in message
+    for name in known_env_names():
+        assert name in message
+    with pytest.raises(UnknownEnvironmentError, match="NoSuchEnv-v0"):
+        make_env("NoSuchEnv-v0")
+
+
+@pytest.mark.parametrize("name", ["Pendulum-v1", "Lift"])
+def test_unknown_option_key_raises_validation_error(name):
+    with pytest.raises(pydantic.ValidationError) as excinfo:
+        make_env(name, {"obs_keyz": ["object-state"]})
+    assert "obs_keyz" in str(excinfo.value)
+    assert any(e["loc"] == ("obs_keyz",) for e in excinfo.value.errors())
+
+
+def test_bad_option_value_and_bad_horizon_or_seed():
+    with pytest.raises(pydantic.ValidationError, match="control_freq"):
+        make_env("Lift", {"control_freq": 0})
+    with pytest.raises(ValueError, match="horizon"):
+        make_env("Pendulum-v1", horizon=0)
+    with pytest.raises(TypeError, match="horizon"):
+        make_env("Pendulum-v1", horizon=2.5)
+    with pytest.raises(ValueError, match="seed"):
+        make_env("Pendulum-v1", seed=-1)
+
+
+def test_import_does_not_import_robosuite_or_print():
+    code = textwrap.dedent(
+        """
+        import sys
+        import lle_service.envs
+        print("ROBOSUITE_IMPORTED" if "robosuite" in sys.modules else "ROBOSUITE_NOT_IMPORTED")
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "ROBOSUITE_NOT_IMPORTED"
+    assert proc.stderr == ""
+
+
+def test_robosuite_is_quiet_and_leaves_gymnasium_mujoco_working():
+    """Making Lift prints nothing, keeps MUJOCO_GL as it was, and HalfCheetah still works after."""
+    code = textwrap.dedent(
+        """
+        import json, os, sys
+        before = os.environ.get("MUJOCO_GL")
+        from lle_service.envs import make_env
+        lift = make_env("Lift", horizon=3, seed=0)
+        lift.reset()
+        lift.step(lift.action_space.sample())
+        lift.close()
+        after = os.environ.get("MUJOCO_GL")
+        cheetah = make_env("HalfCheetah-v5", seed=0)
+        obs, _ = cheetah.reset()
+        obs2, *_ = cheetah.step(cheetah.action_space.sample())
+        cheetah.close()
+        sys.stdout.write(json.dumps({"robosuite": "robosuite" in sys.modules, "before": before,
+                                     "after": after, "dim": int(obs2.shape[0])}))
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True, text=True, cwd=REPO_ROOT, timeout=180, env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == "", proc.stderr
+    result = json.loads(proc.stdout)  # nothing but our JSON on stdout
+    assert result == {"robosuite": True, "before": None, "after": None, "dim": 17}
+
+
+# ---------------------------------------------------------------- every env
+
+
+@pytest.mark.parametrize("name", GYM_ENVS)
+def test_gymnasium_env_passes_check_env(name):
+    env = make_env(name, seed=0)
+    try:
+        assert isinstance(env, gym.Env)
+        _assert_spaces_ok(env)
+        messages = _check_env_warnings(env)
+        expected = [_WRAPPED_NOTICE]
+        low, high = env.action_space.low, env.action_space.high
+        if np.any(low < -1) or np.any(high > 1):
+            expected.append(_ACTION_RANGE_NOTICE)
+        unexpected = [m for m in messages if not any(e in m for e in expected)]
+        assert unexpected == []
+    finally:
+        env.close()
+
+
+def test_lift_passes_check_env_without_warnings(lift):
+    assert isinstance(lift, gym.Env)
+    assert lift.unwrapped is lift
+    _assert_spaces_ok(lift)
+    assert _check_env_warnings(lift) == []
+
+
+@pytest.mark.parametrize("name", GYM_ENVS + ["Lift"])
+def test_observations_float32_inside_space(name, lift):
+    env = lift if name == "Lift" else make_env(name, seed=1)
+    obs, info = env.reset(seed=1)
+    assert isinstance(info, dict)
+    _assert_obs_ok(env, obs)
+    for _ in range(10):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        _assert_obs_ok(env, obs)
+        assert isinstance(reward, float)
+        assert type(terminated) is bool and type(truncated) is bool
+        if env is not lift:
+            assert "is_success" not in info  # no success notion: none invented
+    if env is not lift:
+        env.close()
+
+
+# ---------------------------------------------------------------- gymnasium envs
+
+
+def test_gymnasium_default_horizon_is_registered_time_limit():
+    env = make_env("Pendulum-v1", seed=0)
+    assert env.horizon == gym.spec("Pendulum-v1").max_episode_steps == 200
+    env.reset()
+    for t in range(1, 201):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert terminated is False
+        assert truncated is (t == 200)
+    env.close()
+
+
+@pytest.mark.parametrize("name", ["Pendulum-v1", "HalfCheetah-v5"])
+def test_gymnasium_horizon_override_truncates_at_that_step(name):
+    env = make_env(name, horizon=7, seed=0)
+    assert describe_env(name, horizon=7)["horizon"] == 7
+    env.reset()
+    for t in range(1, 8):
+        _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape, np.float32))
+        assert terminated is False
+        assert truncated is (t == 7)
+    env.close()
+
+
+def test_gymnasium_seeding():
+    a, b, c = (make_env("HalfCheetah-v5", seed=s) for s in (3, 3, 4))
+    obs_a, obs_b, obs_c = a.reset()[0], b.reset()[0], c.reset()[0]
+    assert np.array_equal(obs_a, obs_b)
+    assert not np.array_equal(obs_a, obs_c)
+    assert np.array_equal(obs_a, a.reset(seed=3)[0])  # the first reset used the constructor seed
+    samples = [[e.action_space.sample() for _ in range(3)] for e in (a, b, c)]
+    assert all(np.array_equal(x, y) for x, y in zip(samples[0], samples[1]))
+    assert not np.array_equal(samples[0][0], samples[2][0])
+    for e in (a, b, c):
+        e.close()
+
+
+def test_describe_gymnasium_env():
+    assert describe_env("HalfCheetah-v5") == {
+        "name": "HalfCheetah-v5",
+        "family": "gymnasium",
+        "obs_dim": 17,
+        "action_dim": 6,
+        "horizon": 1000,
+        "description": get_env_spec("HalfCheetah-v5").description,
+    }
+
+
+# ---------------------------------------------------------------- robosuite Lift
+
+
+def test_lift_dims(lift):
+    assert lift.observation_space.shape == (60,)
+    assert lift.action_space.shape == (7,)  # Panda BASIC: OSC_POSE 6 + gripper 1
+    assert np.all(lift.action_space.low == -1) and np.all(lift.action_space.high == 1)
+    assert lift.horizon == 1000
+    # object-state comes first: its first three entries are the cube position
+    obs, _ = lift.reset(seed=0)
+    raw = lift.raw_env
+    cube_pos = raw.sim.data.body_xpos[raw.cube_body_id]
+    np.testing.assert_allclose(obs[:3], cube_pos, atol=1e-6)
+
+
+def test_lift_horizon_is_truncated_not_terminated():
+    env = make_env("Lift", horizon=5, seed=0)
+    try:
+        env.reset()
+        for t in range(1, 6):
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            assert terminated is False
+            assert truncated is (t == 5)
+            assert type(info["is_success"]) is bool
+        # a new episode starts a new count
+        env.reset()
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert (terminated, truncated) == (False, False)
+    finally:
+        env.close()
+
+
+def test_lift_is_success_follows_the_task(lift):
+    lift.reset(seed=0)
+    _, _, _, _, info = lift.step(np.zeros(7, np.float32))
+    assert info["is_success"] is False  # cube resting on the table
+    raw = lift.raw_env
+    qpos = raw.sim.data.get_joint_qpos(raw.cube.joints[0]).copy()
+    qpos[2] += 0.25  # teleport the cube 25 cm up: it cannot fall back below 4 cm in one step
+    raw.sim.data.set_joint_qpos(raw.cube.joints[0], qpos)
+    raw.sim.forward()
+    _, _, terminated, _, info = lift.step(np.zeros(7, np.float32))
+    assert info["is_success"] is True
+    assert terminated is False  # success does not end a robosuite episode
+    lift.reset(seed=0)
+
+
+def test_lift_reset_seed_reseeds_the_task(lift):
+    first, _ = lift.reset(seed=11)
+    again, _ = lift.reset(seed=11)
+    other, _ = lift.reset(seed=12)
+    assert np.array_equal(first, again)
+    assert not np.array_equal(first, other)
+    # the cube placement itself differs (the placement sampler's RNG is really reseeded)
+    assert not np.allclose(first[:2], other[:2])
+
+
+def test_lift_constructor_seed():
+    a, b, c = (make_env("Lift", seed=s) for s in (5, 5, 6))
+    try:
+        obs_a, obs_b, obs_c = a.reset()[0], b.reset()[0], c.reset()[0]
+        assert np.array_equal(obs_a, obs_b)
+        assert not np.array_equal(obs_a, obs_c)
+        # the first unseeded reset used the constructor seed
+        assert np.array_equal(obs_a, a.reset(seed=5)[0])
+        # and the episodes continue identically
+        action = np.full(7, 0.3, np.float32)
+        assert np.array_equal(a.step(action)[0], b.step(action)[0])
+        samples = [[e.action_space.sample() for _ in range(3)] for e in (a, b, c)]
+        assert all(np.array_equal(x, y) for x, y in zip(samples[0], samples[1]))
+        assert not np.array_equal(samples[0][0], samples[2][0])
+        assert a.observation_space.sample().dtype == np.float32
+    finally:
+        for e in (a, b, c):
+            e.close()
+
+
+def test_lift_obs_keys_option_and_describe():
+    info = describe_env("Lift", {"obs_keys": ["robot0_proprio-state"]}, horizon=50)
+    assert info["obs_dim"] == 50 and info["action_dim"] == 7 and info["horizon"] == 50
+    assert info["family"] == "robosuite" and info["name"] == "Lift"
+    with pytest.raises(ValueError, match="cube_poz") as excinfo:
+        make_env("Lift", {"obs_keys": ["cube_poz"]})
+    assert "cube_pos" in str(excinfo.value)  # the error lists the available keys
+
+
+def test_lift_step_before_reset_raises():
+    env = make_env("Lift", horizon=5)
+    try:
+        with pytest.raises(gym.error.ResetNeeded):
+            env.step(env.action_space.sample())
+    finally:
+        env.close()
+        env.close()  # closing twice is allowed
+
+
+def test_lift_hard_reset_reseeds_per_model_randomness_too():
+    """hard_reset=True rebuilds the model each reset, so the cube size follows the reset seed:
+    instances built with different seeds agree after reset(seed=s). (With the default
+    hard_reset=False the cube size is drawn once per instance, from the constructor seed.)"""
+    a, b = (make_env("Lift", {"hard_reset": True}, horizon=5, seed=s) for s in (0, 1))
+    try:
+        obs_a, obs_b = a.reset(seed=9)[0], b.reset(seed=9)[0]
+        assert np.array_equal(obs_a, obs_b)
+        assert a.raw_env.cube.size == b.raw_env.cube.size
+        assert not np.array_equal(obs_a, a.reset(seed=10)[0])
+    finally:
+        a.close()
+        b.close()
+
+
+def test_specs_pickle():
+    import pickle
+
+    for name in known_env_names():
+        spec = pickle.loads(pickle.dumps(get_env_spec(name)))
+        assert spec.name == name and spec.family == get_env_spec(name).family
+    env = pickle.loads(pickle.dumps(get_env_spec("Pendulum-v1"))).make(horizon=3)
+    assert env.horizon == 3
+    env.close()
