@@ -6,6 +6,7 @@ This is the only place where schema fields meet RLlib names; every field of
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,18 @@ from rllib_models.sac_algorithm import BackboneSACConfig
 #: unpickles the config: ``register_env`` travels with the function).
 RLLIB_ENV_NAME = "lle_service_env"
 SUCCESS_RATE = "success_rate"
+
+
+class _DropNewApiStackNotice(logging.Filter):
+    """RLlib 2.60 warns on every config validation that the new API stack (the default,
+    and what we use on purpose) is in use; that is noise in every run's log."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "on the new API stack" not in record.getMessage()
+
+
+for _name in ("ray.rllib.algorithms.algorithm_config", "ray.rllib.algorithms.sac.sac"):
+    logging.getLogger(_name).addFilter(_DropNewApiStackNotice())
 
 
 def rllib_env_creator(env_config: dict[str, Any]):
