@@ -16,6 +16,7 @@ from ray.tune.registry import register_env
 
 from lle_service.config import Experiment
 from lle_service.envs import make_env
+from lle_service.methods import METHODS
 from rllib_models.sac_algorithm import BackboneSACConfig
 
 #: The name under which our env creator is registered with Ray (in every process that
@@ -65,10 +66,34 @@ def _on_episode_end(*, episode, env_runner, metrics_logger, **kwargs) -> None:
 
 def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
     """The full RLlib config of one experiment's training run."""
-    if experiment.method != "sac":  # the schema only admits implemented methods
-        raise ValueError(f"no builder for method {experiment.method!r}")
+    method = METHODS[experiment.method]  # the schema admits only these names
     register_env(RLLIB_ENV_NAME, rllib_env_creator)
-    protocol, sac = experiment.protocol, experiment.sac
+    protocol, sac, lle = experiment.protocol, experiment.sac, experiment.lle
+    model_config: dict[str, Any] = {
+        "feature_dim": sac.feature_dim,
+        "encoder_hidden": list(sac.encoder_hidden),
+        "actor_hidden": list(sac.actor_hidden),
+        "critic_hidden": list(sac.critic_hidden),
+        "initial_alpha": sac.initial_alpha,
+    }
+    lle_settings = None
+    if method.uses_lle:
+        model_config.update(
+            lle_encoder_hidden=list(sac.encoder_hidden),
+            fusion=method.fusion or "concat",
+            joint=method.joint,
+            token_size=lle.token_size,
+            token_embed_dim=lle.token_embed_dim,
+        )
+        lle_settings = {
+            "window": lle.window, "lr_w": lle.lr_w, "lr_z": lle.lr_z,
+            "eps_w": lle.eps_w, "eps_z": lle.eps_z,
+            "n_max_w": lle.n_max_w, "n_max_z": lle.n_max_z,
+            "lambda_rec": lle.lambda_rec if method.lambda_rec is None else method.lambda_rec,
+            "w_solver": lle.w_solver, "closed_form_reg": lle.closed_form_reg,
+            "batch_size": protocol.lle_batch_size,
+            "update_interval": lle.update_interval or protocol.lle_batch_size,
+        }
     config = (
         BackboneSACConfig()
         .environment(
@@ -88,15 +113,7 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
             num_cpus_per_env_runner=1,
         )
         .learners(num_learners=0)
-        .rl_module(
-            model_config={
-                "feature_dim": sac.feature_dim,
-                "encoder_hidden": list(sac.encoder_hidden),
-                "actor_hidden": list(sac.actor_hidden),
-                "critic_hidden": list(sac.critic_hidden),
-                "initial_alpha": sac.initial_alpha,
-            }
-        )
+        .rl_module(model_config=model_config)
         .training(
             gamma=sac.gamma,
             tau=sac.tau,
@@ -113,6 +130,7 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
             target_network_frequency=protocol.target_network_frequency,
             buffer_capacity=sac.buffer_size,
             autotune_alpha=sac.autotune_alpha,
+            lle=lle_settings,
             n_step=1,
         )
         .reporting(

@@ -2,6 +2,7 @@
 
     lle-service train CONFIG [--tracking-uri URI] [--address ADDR] [--set PATH=VALUE]...
     lle-service validate CONFIG...
+    lle-service attention CHECKPOINT [--env NAME] [--episodes N] [--out DIR]
     lle-service envs [--json]
 
 Configs are validated completely (every error, with file, line and field) before Ray or
@@ -89,6 +90,28 @@ def _cmd_envs(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_attention(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from lle_service.analysis import attention_report
+    from lle_service.tracking import log_artifacts_to_run
+
+    out = Path(args.out or Path(args.checkpoint) / "attention")
+    try:
+        maps, files, meta = attention_report(args.checkpoint, episodes=args.episodes,
+                                             out_dir=out, env_name=args.env)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for path in files:
+        print(f"wrote {path}")
+    if not args.no_tracking and meta.get("run_id"):
+        uri = log_artifacts_to_run(meta["run_id"], out, "attention",
+                                   cli_uri=args.tracking_uri, stored_uri=meta.get("tracking_uri"))
+        print(f"logged to MLflow run {meta['run_id']} at {uri} under attention/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lle-service",
@@ -115,6 +138,22 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Validate config files; exits 1 if any is invalid.")
     p.add_argument("configs", nargs="+", metavar="CONFIG", help="YAML file(s)")
     p.set_defaults(func=_cmd_validate)
+
+    p = sub.add_parser("attention", help="attention maps of a SAC-LLE checkpoint",
+                       description="Roll out a checkpoint's deterministic policy, record the "
+                                   "fusion's self-attention and write heatmaps of the early, "
+                                   "middle and late thirds of the episodes (PNG + .npz); logs "
+                                   "them to the checkpoint's MLflow run under attention/.")
+    p.add_argument("checkpoint", help="checkpoint folder printed by `lle-service train`")
+    p.add_argument("--env", default=None,
+                   help="environment to roll out in (default: the run's own)")
+    p.add_argument("--episodes", type=int, default=3, help="episodes to average (default 3)")
+    p.add_argument("--out", default=None, help="output folder (default: CHECKPOINT/attention)")
+    p.add_argument("--tracking-uri", default=None,
+                   help="MLflow tracking URI (default: the one the run used, then "
+                        "$MLFLOW_TRACKING_URI, then sqlite:///./mlflow.db)")
+    p.add_argument("--no-tracking", action="store_true", help="do not log to MLflow")
+    p.set_defaults(func=_cmd_attention)
 
     p = sub.add_parser("envs", help="list the registered environments",
                        description="List environments with observation/action dims "

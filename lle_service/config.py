@@ -318,6 +318,13 @@ class Experiment(StrictModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> "Experiment":
+        method = METHODS[self.method]
+        fused_width = 2 * self.sac.feature_dim
+        if method.fusion == "self_attention" and fused_width % self.lle.token_size:
+            raise ValueError(
+                f"lle.token_size ({self.lle.token_size}) must divide the fused width "
+                f"2 * sac.feature_dim = {fused_width}"
+            )
         if self.stop.env_steps < self.protocol.learning_starts:
             raise ValueError(
                 f"stop.env_steps ({self.stop.env_steps}) is below "

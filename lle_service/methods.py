@@ -1,15 +1,43 @@
-"""The methods an experiment can name (``method:`` in YAML).
+"""The methods an experiment can name (``method:`` in YAML) and what each one changes.
 
 This table is the schema's source of truth for which names are valid; the builder
-(`lle_service.builder`) maps each name to its RLModule, learner and settings. A name is
-listed here only once it is implemented end to end.
+(`lle_service.builder`) turns an entry into RLlib settings. Every method shares the backbone
+of DESIGN.md §4, so two methods differ exactly in what their entry says.
 """
 
 from __future__ import annotations
 
-METHODS: dict[str, str] = {
-    "sac": "SAC on the shared backbone (reward encoder shared by actor and critics, "
-    "trained by the critic loss; DESIGN.md §4).",
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Method:
+    description: str
+    #: None: plain SAC. Otherwise the LLE branch is on, with this fusion (ignored if joint).
+    fusion: str | None = None
+    #: SAC-LLE (Joint): one encoder trained by SAC and the LLE losses, no fusion.
+    joint: bool = False
+    #: Forces lambda_rec (the no-regularizer ablation sets it to 0).
+    lambda_rec: float | None = None
+
+    @property
+    def uses_lle(self) -> bool:
+        return self.fusion is not None or self.joint
+
+
+METHODS: dict[str, Method] = {
+    "sac": Method("SAC on the shared backbone (reward encoder trained by the critic)."),
+    "sac_lle": Method("SAC-LLE: LLE encoder fused with the reward encoder by "
+                      "self-attention (the paper's method).", fusion="self_attention"),
+    "sac_lle_joint": Method("SAC-LLE (Joint): one encoder trained by SAC + L_z + L_rec, "
+                            "no fusion.", joint=True),
+    "concat": Method("Fusion ablation: f = [z_rew ; z_lle] (static concatenation).",
+                     fusion="concat"),
+    "mlp_fusion": Method("Fusion ablation: f = MLP([z_rew ; z_lle]).", fusion="mlp"),
+    "scalar_gate": Method("Fusion ablation: f = [(1-g) z_rew ; g z_lle], one learned gate.",
+                          fusion="scalar_gate"),
+    "no_regularizer": Method("Regularizer ablation: SAC-LLE with lambda_rec = 0 (no eq. 3).",
+                             fusion="self_attention", lambda_rec=0.0),
 }
 
 

@@ -161,3 +161,13 @@ class RunTracker:
             status = "FAILED"
             self.client.set_tag(self.run_id, "error", f"{exc_type.__name__}: {exc}"[:5000])
         self.client.set_terminated(self.run_id, status=status)
+
+
+def log_artifacts_to_run(
+    run_id: str, local_dir: str | Path, artifact_path: str, *, cli_uri: str | None = None,
+    stored_uri: str | None = None,
+) -> str:
+    """Add files to an existing run (analysis outputs); returns the URI used."""
+    uri = resolve_tracking_uri(cli_uri, stored_uri)
+    MlflowClient(tracking_uri=uri).log_artifacts(run_id, str(local_dir), artifact_path)
+    return redact_uri(uri)

@@ -15,6 +15,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from lle_service.checkpoints import write_checkpoint_metadata
 from lle_service.config import Experiment
 from lle_service.envs import make_env
 from lle_service.tracking import RunTracker, redact_uri, resolve_tracking_uri
@@ -31,6 +32,7 @@ _ENV_RUNNER_METRICS = {
 _LEARNER_METRICS = (
     "critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean",
     "target_q_mean", "num_critic_updates", "num_target_updates", "num_skipped_updates",
+    "lle_rec_loss",
 )
 
 
@@ -201,6 +203,8 @@ def train(
                 for key in _LEARNER_METRICS:
                     if key in learner:
                         row[f"learner/{key}"] = float(learner[key])
+                for key, value in result.get("lle", {}).items():
+                    row[f"lle/{key}"] = float(value)
                 if eval_every and steps - last_eval_at >= eval_every and steps < total:
                     last_eval_at = steps
                     eval_metrics = evaluate(algo.get_module(), experiment,
@@ -250,6 +254,11 @@ def _save_checkpoint(algo: Any, experiment: Experiment, tracker: RunTracker | No
     path = (Path(experiment.tracking.checkpoint_dir) / name).resolve()
     path.mkdir(parents=True, exist_ok=True)
     algo.save_to_path(str(path))
+    write_checkpoint_metadata(
+        path, experiment,
+        run_id=tracker.run_id if tracker else None,
+        tracking_uri=redact_uri(tracker.uri) if tracker else None,
+    )
     if tracker and experiment.tracking.log_checkpoint:
         tracker.log_artifacts(path, "checkpoint")
     return str(path)

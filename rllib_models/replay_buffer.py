@@ -54,6 +54,12 @@ class TransitionRingBuffer:
         self.truncateds = np.zeros(capacity, bool)
         self.episode_ids = np.full(capacity, -1, np.int64)
         self.steps = np.zeros(capacity, np.int64)
+        # Slot of the previous / next step of the same episode (-1: none). A link is only
+        # trusted if the linked slot still holds (same episode id, step -/+ 1): eviction
+        # overwrites slots, which invalidates the links pointing at them.
+        self.prev_slot = np.full(capacity, -1, np.int64)
+        self.next_slot = np.full(capacity, -1, np.int64)
+        self._last_slot_of: dict[int, int] = {}  # ongoing episode id -> slot of its last step
         self._cursor = 0  # next slot to write
         self._size = 0
         self._num_added = 0
@@ -71,11 +77,7 @@ class TransitionRingBuffer:
 
     @property
     def nbytes(self) -> int:
-        return sum(
-            a.nbytes
-            for a in (self.obs, self.next_obs, self.actions, self.rewards, self.terminateds,
-                      self.truncateds, self.episode_ids, self.steps)
-        )
+        return sum(getattr(self, name).nbytes for name in self._ARRAYS)
 
     def _episode_id(self, uuid: str, done: bool) -> int:
         eid = self._episode_id_of.get(uuid)
@@ -111,6 +113,8 @@ class TransitionRingBuffer:
             self._num_added += n - self.capacity
             n = self.capacity
         idx = (self._cursor + np.arange(n)) % self.capacity
+        self._link(idx, np.asarray(episode_ids), np.asarray(steps),
+                   np.asarray(terminateds) | np.asarray(truncateds))
         self.obs[idx] = obs
         self.actions[idx] = actions
         self.rewards[idx] = rewards
@@ -122,6 +126,69 @@ class TransitionRingBuffer:
         self._cursor = int((self._cursor + n) % self.capacity)
         self._size = min(self._size + n, self.capacity)
         self._num_added += n
+
+    def _link(self, idx: np.ndarray, episode_ids: np.ndarray, steps: np.ndarray,
+              done: np.ndarray) -> None:
+        """Link the new slots ``idx`` to their predecessors (rows arrive in step order)."""
+        prev = np.full(len(idx), -1, np.int64)
+        within = (episode_ids[1:] == episode_ids[:-1]) & (steps[1:] == steps[:-1] + 1)
+        prev[1:][within] = idx[:-1][within]
+        for row in np.flatnonzero(prev == -1):
+            slot = self._last_slot_of.get(int(episode_ids[row]), -1)
+            if slot >= 0 and self.episode_ids[slot] == episode_ids[row] and (
+                self.steps[slot] == steps[row] - 1
+            ):
+                prev[row] = slot
+        self.prev_slot[idx] = prev
+        self.next_slot[idx] = -1
+        has_prev = prev >= 0
+        self.next_slot[prev[has_prev]] = idx[has_prev]
+        # The episode's newest slot, for the next chunk; finished episodes are dropped.
+        for eid in np.unique(episode_ids):
+            rows = np.flatnonzero(episode_ids == eid)
+            if done[rows[-1]]:
+                self._last_slot_of.pop(int(eid), None)
+            else:
+                self._last_slot_of[int(eid)] = int(idx[rows[-1]])
+
+    def _walk(self, idx: np.ndarray, links: np.ndarray, direction: int, depth: int) -> np.ndarray:
+        """Slots of up to ``depth`` consecutive steps before (direction -1) or after (+1)
+        each slot of ``idx`` in its episode: [B, depth], -1 once the chain ends."""
+        out = np.full((len(idx), depth), -1, np.int64)
+        eid, step = self.episode_ids[idx], self.steps[idx]
+        current, alive = idx.copy(), np.ones(len(idx), bool)
+        for k in range(depth):
+            nxt = links[current]
+            safe = np.where(nxt >= 0, nxt, 0)
+            alive &= (nxt >= 0) & (self.episode_ids[safe] == eid) & (
+                self.steps[safe] == step + direction * (k + 1))
+            out[:, k] = np.where(alive, nxt, -1)
+            current = np.where(alive, nxt, current)
+        return out
+
+    def neighbours(self, idx: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+        """Temporal neighbours of the slots ``idx`` (DESIGN.md §4 "Neighbours").
+
+        The window of ``window`` consecutive steps around each step never crosses an
+        episode boundary (nor a slot evicted from the ring) and slides inwards at the
+        edges; episodes with fewer stored steps are masked.
+        Returns neighbour observations [B, window-1, D] (zeros where masked) and the mask.
+        """
+        from rllib_models.lle import temporal_window  # torch: only needed by LLE methods
+        import torch
+
+        depth = window - 1
+        before = self._walk(idx, self.prev_slot, -1, depth)
+        after = self._walk(idx, self.next_slot, +1, depth)
+        n_before, n_after = (before >= 0).sum(1), (after >= 0).sum(1)
+        offsets, mask = temporal_window(torch.from_numpy(n_before), torch.from_numpy(n_after),
+                                        window)
+        offsets, mask = offsets.numpy(), mask.numpy()
+        chains = np.concatenate([before[:, ::-1], idx[:, None], after], axis=1)  # offset -depth..depth
+        slots = np.take_along_axis(chains, offsets + depth, axis=1)
+        slots = np.where(mask, slots, 0)
+        neighbour_obs = self.obs[slots] * mask[..., None]
+        return neighbour_obs, mask
 
     def add_episodes(
         self,
@@ -189,7 +256,7 @@ class TransitionRingBuffer:
         )
 
     _ARRAYS = ("obs", "actions", "rewards", "next_obs", "terminateds", "truncateds",
-               "episode_ids", "steps")
+               "episode_ids", "steps", "prev_slot", "next_slot")
 
     def get_state(self) -> dict:
         """Everything needed to resume identically (slots, cursor, sampling RNG)."""
@@ -201,6 +268,7 @@ class TransitionRingBuffer:
             "num_added": self._num_added,
             "next_episode_id": self._next_episode_id,
             "episode_id_of": dict(self._episode_id_of),
+            "last_slot_of": dict(self._last_slot_of),
             "rng": self._rng.bit_generator.state,
         }
 
@@ -216,4 +284,5 @@ class TransitionRingBuffer:
         self._num_added = state["num_added"]
         self._next_episode_id = state["next_episode_id"]
         self._episode_id_of = dict(state["episode_id_of"])
+        self._last_slot_of = dict(state["last_slot_of"])
         self._rng.bit_generator.state = state["rng"]

@@ -38,8 +38,17 @@ from ray.rllib.utils.metrics import (
     TIMERS,
 )
 
+from ray.rllib.connectors.common.batch_individual_items import BatchIndividualItems
+
+from rllib_models.lle_connector import (
+    LLE_NEIGHBOUR_MASK,
+    LLE_NEIGHBOUR_OBS,
+    AddLLENeighbourColumns,
+)
 from rllib_models.replay_buffer import TransitionRingBuffer
 from rllib_models.sac_learner import BackboneSACLearner
+from rllib_models.sac_lle_learner import SACLLELearner
+from rllib_models.sac_lle_module import SACLLERLModule
 from rllib_models.sac_module import SACBackboneRLModule
 
 NUM_UPDATES_LIFETIME = "num_sac_updates_lifetime"
@@ -69,6 +78,9 @@ class BackboneSACConfig(SACConfig):
         self.autotune_alpha = True
         # torch intra-op threads in each env-runner process (set by a callback).
         self.torch_threads = 1
+        # SAC-LLE settings (None = plain SAC): window, lr_w, lr_z, eps_w, eps_z, n_max_w,
+        # n_max_z, lambda_rec, w_solver, closed_form_reg, batch_size, update_interval.
+        self.lle: dict[str, Any] | None = None
         # The stock EpisodeReplayBuffer is not created (our ring buffer replaces it).
         self.replay_buffer_config = {
             "type": "EpisodeReplayBuffer",
@@ -87,6 +99,7 @@ class BackboneSACConfig(SACConfig):
         target_network_frequency: int | None = None,
         buffer_capacity: int | None = None,
         autotune_alpha: bool | None = None,
+        lle: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> "BackboneSACConfig":
         super().training(**kwargs)
@@ -97,16 +110,36 @@ class BackboneSACConfig(SACConfig):
             ("target_network_frequency", target_network_frequency),
             ("buffer_capacity", buffer_capacity),
             ("autotune_alpha", autotune_alpha),
+            ("lle", lle),
         ):
             if value is not None:
                 setattr(self, name, value)
         return self
 
     def get_default_learner_class(self) -> type[BackboneSACLearner]:
-        return BackboneSACLearner
+        return SACLLELearner if self.lle else BackboneSACLearner
 
     def get_default_rl_module_spec(self) -> RLModuleSpec:
-        return RLModuleSpec(module_class=SACBackboneRLModule)
+        return RLModuleSpec(module_class=SACLLERLModule if self.lle else SACBackboneRLModule)
+
+    def build_learner_connector(self, input_observation_space, input_action_space, device=None):
+        pipeline = super().build_learner_connector(
+            input_observation_space=input_observation_space,
+            input_action_space=input_action_space,
+            device=device,
+        )
+        if self.lle:
+            # Before batching, so the episodes path adds per-episode items in the same order
+            # as the observations (DESIGN.md §7 batch path: the learner calls it itself).
+            pipeline.insert_before(
+                BatchIndividualItems,
+                AddLLENeighbourColumns(
+                    window=self.lle["window"], w_solver=self.lle["w_solver"],
+                    lr_w=self.lle["lr_w"], eps_w=self.lle["eps_w"], n_max_w=self.lle["n_max_w"],
+                    closed_form_reg=self.lle["closed_form_reg"],
+                ),
+            )
+        return pipeline
 
     def validate(self) -> None:
         super().validate()
@@ -138,6 +171,7 @@ class BackboneSAC(SAC):
             seed=config.seed,
         )
         self._num_updates = 0
+        self._lle_updated_at = config.num_steps_sampled_before_learning_starts
 
     def _spaces(self):
         if self.env_runner is not None:
@@ -215,15 +249,37 @@ class BackboneSAC(SAC):
         self.metrics.log_value(NUM_UPDATES_LIFETIME, self._num_updates, reduce="max")
         self.metrics.log_value(BUFFER_SIZE, len(self.replay), window=1)
 
+        if config.lle:
+            self._lle_updates_due()
+
         with self.metrics.log_time((TIMERS, SYNCH_WORKER_WEIGHTS_TIMER)):
             self.env_runner_group.sync_weights(
                 from_worker_or_learner_group=self.learner_group,
                 inference_only=True,
             )
 
+    def _lle_updates_due(self) -> None:
+        """Algorithm 1: an LLE_Update every ``update_interval`` env steps, each on a fresh
+        minibatch of ``batch_size`` states with their temporal neighbours."""
+        lle = self.config.lle
+        steps = self.replay.num_added
+        while steps - self._lle_updated_at >= lle["update_interval"]:
+            self._lle_updated_at += lle["update_interval"]
+            sampled = self.replay.sample(lle["batch_size"])
+            neighbour_obs, mask = self.replay.neighbours(sampled.indices, lle["window"])
+            batch = {Columns.OBS: sampled.obs, LLE_NEIGHBOUR_OBS: neighbour_obs,
+                     LLE_NEIGHBOUR_MASK: mask}
+            # One local learner (num_learners=0), so one result.
+            results = [r.get() for r in self.learner_group.foreach_learner(
+                lambda learner: learner.lle_update(batch=batch)
+            )]
+            self.metrics.log_dict(results[0], key="lle", window=1)
+            self.metrics.log_value(("lle", "num_updates"), 1, reduce="lifetime_sum")
+
     def get_state(self, *args, **kwargs) -> dict:
         state = super().get_state(*args, **kwargs)
         state["num_sac_updates"] = self._num_updates
+        state["lle_updated_at"] = self._lle_updated_at
         if self.config.get("store_buffer_in_checkpoints"):
             state["transition_buffer"] = self.replay.get_state()
         return state
@@ -231,5 +287,6 @@ class BackboneSAC(SAC):
     def set_state(self, state: dict) -> None:
         super().set_state(state)
         self._num_updates = state.get("num_sac_updates", self._num_updates)
+        self._lle_updated_at = state.get("lle_updated_at", self._lle_updated_at)
         if "transition_buffer" in state:
             self.replay.set_state(state["transition_buffer"])

@@ -100,7 +100,8 @@ class BackboneSACLearner(SACTorchLearner):
                 rewards, terminateds, module.target_q_min(next_obs, next_actions),
                 next_logp, alpha, config.gamma,
             )
-        q1, q2 = module.q_values(module.features(obs), actions)
+        features = module.features(obs)
+        q1, q2 = module.q_values(features, actions)
         loss_q = critic_loss(q1, q2, target)
         if not torch.isfinite(loss_q):
             # A NaN/inf reward or an exploded target: skip the step instead of writing
@@ -119,8 +120,9 @@ class BackboneSACLearner(SACTorchLearner):
             actor_opt = self.get_optimizer(module_id, "actor")
             alpha_opt = self.get_optimizer(module_id, "alpha")
             target_entropy = self._target_entropy(module, config)
-            with torch.no_grad():
-                features = module.features(obs)  # detached: the actor never trains it
+            # The critic step's features, detached: the actor never trains the
+            # representation, and the (expensive, for attention fusion) forward is reused.
+            features = features.detach()
             q_head_params = module.q_head_parameters()
             for _ in range(config.policy_frequency):
                 mean, log_std = module.policy(features)
@@ -154,12 +156,24 @@ class BackboneSACLearner(SACTorchLearner):
             polyak_update(online, target_params, config.tau)
             self._num_target_updates[module_id] = self._num_target_updates.get(module_id, 0) + 1
 
+        self._after_sac_step(module_id, module, batch, stats)
+
         sums = self._stat_sums.setdefault(module_id, {})
         counts = self._stat_counts.setdefault(module_id, {})
         for key, value in stats.items():
             sums[key] = sums[key] + value if key in sums else value
             counts[key] = counts.get(key, 0) + 1
         return loss_q.detach()
+
+    def _after_sac_step(
+        self,
+        module_id: ModuleID,
+        module: SACBackboneRLModule,
+        batch: dict[str, torch.Tensor],
+        stats: dict[str, torch.Tensor],
+    ) -> None:
+        """Hook for representation objectives that step once per SAC update (SAC-LLE's
+        L_rec step, auxiliary-loss baselines); add scalar tensors to ``stats``."""
 
     def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
         # Learner's hook (lr schedules), deliberately not DQNLearner's per-call target

@@ -79,24 +79,33 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
             )
         self.obs_dim = int(math.prod(self.observation_space.shape))
         self.action_dim = int(math.prod(self.action_space.shape))
-        d = int(cfg["feature_dim"])
-        self.encoder = mlp(self.obs_dim, list(cfg["encoder_hidden"]), d)
-        self.actor = mlp(d, list(cfg["actor_hidden"]), 2 * self.action_dim)
+        feature_dim = self._build_representation(cfg)
+        self.actor = mlp(feature_dim, list(cfg["actor_hidden"]), 2 * self.action_dim)
         if not self.inference_only:
-            self.q1 = mlp(d + self.action_dim, list(cfg["critic_hidden"]), 1)
-            self.q2 = mlp(d + self.action_dim, list(cfg["critic_hidden"]), 1)
+            self.q1 = mlp(feature_dim + self.action_dim, list(cfg["critic_hidden"]), 1)
+            self.q2 = mlp(feature_dim + self.action_dim, list(cfg["critic_hidden"]), 1)
             self.log_alpha = nn.Parameter(
                 torch.tensor(math.log(float(cfg["initial_alpha"])), dtype=torch.float32)
             )
 
     # ---- representation --------------------------------------------------------------
 
+    #: Modules of the state representation that the critic loss trains and the targets
+    #: Polyak-copy (as target_<name>).
+    representation_names: tuple[str, ...] = ("encoder",)
+
+    def _build_representation(self, cfg: dict[str, Any]) -> int:
+        """Build the representation's modules; return the width of f(s)."""
+        d = int(cfg["feature_dim"])
+        self.encoder = mlp(self.obs_dim, list(cfg["encoder_hidden"]), d)
+        return d
+
     def features(self, obs: torch.Tensor) -> torch.Tensor:
-        """f(s) [B, d] from obs [B, D]."""
+        """f(s) [B, F] from obs [B, D]."""
         return self.encoder(obs)
 
     def target_features(self, obs: torch.Tensor) -> torch.Tensor:
-        """The target networks' f'(s) [B, d]."""
+        """The target networks' f'(s) [B, F]."""
         return self.target_encoder(obs)
 
     # ---- heads -----------------------------------------------------------------------
@@ -119,8 +128,10 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
         return torch.min(self.target_q1(x), self.target_q2(x)).squeeze(-1)
 
     def critic_parameters(self) -> list[nn.Parameter]:
-        """What the critic loss trains: the encoder (shared representation) and Q heads."""
-        return [*self.encoder.parameters(), *self.q1.parameters(), *self.q2.parameters()]
+        """What the critic loss trains: the representation and the Q heads."""
+        params = [p for name in self.representation_names
+                  for p in getattr(self, name).parameters()]
+        return params + self.q_head_parameters()
 
     def actor_parameters(self) -> list[nn.Parameter]:
         return list(self.actor.parameters())
@@ -151,19 +162,16 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
     # ---- RLlib APIs ------------------------------------------------------------------
 
     def get_non_inference_attributes(self) -> list[str]:
-        return ["q1", "q2", "log_alpha", "target_encoder", "target_q1", "target_q2"]
+        targets = [f"target_{name}" for name in (*self.representation_names, "q1", "q2")]
+        return ["q1", "q2", "log_alpha", *targets]
 
     def make_target_networks(self) -> None:
-        self.target_encoder = make_target_network(self.encoder)
-        self.target_q1 = make_target_network(self.q1)
-        self.target_q2 = make_target_network(self.q2)
+        for name in (*self.representation_names, "q1", "q2"):
+            setattr(self, f"target_{name}", make_target_network(getattr(self, name)))
 
     def get_target_network_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
-        return [
-            (self.encoder, self.target_encoder),
-            (self.q1, self.target_q1),
-            (self.q2, self.target_q2),
-        ]
+        return [(getattr(self, name), getattr(self, f"target_{name}"))
+                for name in (*self.representation_names, "q1", "q2")]
 
     def forward_target(self, batch: dict[str, Any], **kwargs) -> torch.Tensor:
         return self.target_q_min(batch[Columns.OBS], batch[Columns.ACTIONS])

@@ -10,6 +10,15 @@ import gymnasium as gym
 import numpy as np
 from pydantic import BaseModel
 
+from .catch.tasks import MAX_EPISODE_STEPS
+from .catch.tasks import TASKS as DEXGYM_TASKS
+from .dexgym_envs import (
+    DexGymOptions,
+    declared_dims,
+    describe_task,
+    make_dexgym_env,
+    register_gymnasium_ids,
+)
 from .gymnasium_envs import GymnasiumOptions, make_gymnasium_env
 from .robosuite_envs import ROBOSUITE_DEFAULT_HORIZON, RobosuiteOptions, make_robosuite_env
 from .spec import EnvSpec, UnknownEnvironmentError
@@ -21,14 +30,23 @@ _GYMNASIUM_ENVS: tuple[tuple[str, str], ...] = (
     ("HalfCheetah-v5", "MuJoCo planar cheetah running; 17-d obs, 6-d torques, 1000 steps."),
 )
 
-# Robosuite tasks (DESIGN.md §6): (registry name, robosuite env name, description, extra
-# suite.make kwargs). Adding a task is one line, e.g.
-#   ("Stack", "Stack", "Panda stacks the red cube on the green one.", {}),
-#   ("NutAssemblySquare", "NutAssemblySquare", "Panda fits the square nut on its peg.", {}),
-#   ("PickPlaceCan", "PickPlaceCan", "Panda moves the can into its bin.", {}),
-# (check its obs dim with describe_env and add it to the tests).
-_ROBOSUITE_TASKS: tuple[tuple[str, str, str, dict[str, Any]], ...] = (
-    ("Lift", "Lift", "Robosuite Lift: Panda lifts a cube > 4 cm off the table; 60-d obs, 7-d action.", {}),
+# Robosuite tasks (DESIGN.md §6), Panda, BASIC controller: (registry name = robosuite env name,
+# description, (obs dim, action dim) with the default obs_keys object-state + robot0_proprio-state).
+# The dims are measured (tests/test_envs.py rebuilds each task and compares) and documented in
+# docs/environments.md; object-state is the task's part, robot0_proprio-state is always 50.
+_ROBOSUITE_TASKS: tuple[tuple[str, str, tuple[int, int]], ...] = (
+    ("Lift", "Panda lifts a cube > 4 cm off the table.", (60, 7)),
+    ("Stack", "Panda stacks the red cube on the green one.", (73, 7)),
+    ("NutAssembly", "Panda fits the square and the round nut on their pegs.", (78, 7)),
+    ("NutAssemblySingle", "Panda fits one nut, square or round at random, on its peg.", (65, 7)),
+    ("NutAssemblySquare", "Panda fits the square nut on its peg.", (64, 7)),
+    ("NutAssemblyRound", "Panda fits the round nut on its peg.", (64, 7)),
+    ("PickPlace", "Panda moves milk, bread, cereal and can into their bins.", (106, 7)),
+    ("PickPlaceSingle", "Panda moves one object, chosen at random, into its bin.", (65, 7)),
+    ("PickPlaceCan", "Panda moves the can into its bin.", (64, 7)),
+    ("PickPlaceBread", "Panda moves the bread into its bin.", (64, 7)),
+    ("PickPlaceMilk", "Panda moves the milk carton into its bin.", (64, 7)),
+    ("PickPlaceCereal", "Panda moves the cereal box into its bin.", (64, 7)),
 )
 
 ENV_REGISTRY: dict[str, EnvSpec] = {}
@@ -54,15 +72,35 @@ for _env_id, _description in _GYMNASIUM_ENVS:
         )
     )
 
-for _name, _task, _description, _task_kwargs in _ROBOSUITE_TASKS:
+for _task, _description, (_obs_dim, _action_dim) in _ROBOSUITE_TASKS:
     register_env_spec(
         EnvSpec(
-            name=_name,
+            name=_task,
             family="robosuite",
             options_model=RobosuiteOptions,
             default_horizon=ROBOSUITE_DEFAULT_HORIZON,
-            description=_description,
-            factory=functools.partial(make_robosuite_env, _task, dict(_task_kwargs) or None),
+            description=f"Robosuite {_task}: {_description} "
+            f"{_obs_dim}-d obs, {_action_dim}-d action.",
+            factory=functools.partial(make_robosuite_env, _task, None),
+            obs_dim=_obs_dim,
+            action_dim=_action_dim,
+        )
+    )
+
+# Dexterous Gym catch and hand-over tasks (DESIGN.md §6), also gymnasium ids lle/<name>.
+register_gymnasium_ids()
+for _dex_task in DEXGYM_TASKS:
+    _obs_dim, _action_dim = declared_dims(_dex_task)
+    register_env_spec(
+        EnvSpec(
+            name=_dex_task.name,
+            family="dexgym",
+            options_model=DexGymOptions,
+            default_horizon=MAX_EPISODE_STEPS,
+            description=describe_task(_dex_task),
+            factory=functools.partial(make_dexgym_env, _dex_task.name),
+            obs_dim=_obs_dim,
+            action_dim=_action_dim,
         )
     )
 
@@ -97,21 +135,31 @@ def describe_env(
     *,
     horizon: int | None = None,
 ) -> dict[str, Any]:
-    """Construct the env once (then close it) and report its shape.
+    """Report an env's shape: from its declared dims, else by constructing it once (then closing).
 
     Returns ``{"name", "family", "obs_dim", "action_dim", "horizon", "description"}``; ``horizon``
-    is the effective one (the given one, else the env's default / registered TimeLimit).
+    is the effective one (the given one, else the env's default / registered TimeLimit). Envs
+    that declare their dims (robosuite, dexgym) are not built for their default options, so
+    listing all envs takes no simulator time; other options build the env.
     """
     spec = get_env_spec(name)
-    env = spec.make(options, horizon=horizon)
-    try:
-        return {
-            "name": spec.name,
-            "family": spec.family,
-            "obs_dim": int(np.prod(env.observation_space.shape)),
-            "action_dim": int(np.prod(env.action_space.shape)),
-            "horizon": getattr(env, "horizon", None),
-            "description": spec.description,
-        }
-    finally:
-        env.close()
+    validated = spec.validate_options(options)
+    declared = spec.declared_shape(validated)
+    if declared is not None:
+        (obs_dim, action_dim), effective_horizon = declared, spec.effective_horizon(horizon)
+    else:
+        env = spec.make(validated, horizon=horizon)
+        try:
+            obs_dim = int(np.prod(env.observation_space.shape))
+            action_dim = int(np.prod(env.action_space.shape))
+            effective_horizon = getattr(env, "horizon", None)
+        finally:
+            env.close()
+    return {
+        "name": spec.name,
+        "family": spec.family,
+        "obs_dim": obs_dim,
+        "action_dim": action_dim,
+        "horizon": effective_horizon,
+        "description": spec.description,
+    }

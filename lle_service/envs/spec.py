@@ -39,13 +39,16 @@ class EnvSpec:
 
     Attributes:
         name: registry name, e.g. ``"Pendulum-v1"`` or ``"Lift"``.
-        family: ``"gymnasium"`` or ``"robosuite"``.
+        family: ``"gymnasium"``, ``"robosuite"`` or ``"dexgym"``.
         options_model: pydantic v2 model of the env's options (``extra="forbid"``, every field
             has a default and a description).
         default_horizon: steps until ``truncated=True`` when no horizon is given; ``None`` means
             "the env's own registered TimeLimit" (gymnasium envs).
         description: one line for humans (CLI listings, reports).
         factory: builds the env; use :meth:`make` instead of calling it.
+        obs_dim, action_dim: the flat observation and action sizes with the default options,
+            when declared (robosuite and dexgym tasks): listing every env then needs no
+            construction. ``tests/test_envs.py`` checks each against a constructed env.
     """
 
     name: str
@@ -54,6 +57,8 @@ class EnvSpec:
     default_horizon: int | None
     description: str
     factory: EnvFactory = field(repr=False, compare=False, kw_only=True)
+    obs_dim: int | None = field(default=None, kw_only=True)
+    action_dim: int | None = field(default=None, kw_only=True)
 
     def validate_options(self, options: Mapping[str, Any] | BaseModel | None = None) -> BaseModel:
         """Return ``options`` as an instance of :attr:`options_model`.
@@ -90,11 +95,23 @@ class EnvSpec:
                 action and observation spaces.
         """
         validated = self.validate_options(options)
-        horizon = _check_positive_int("horizon", horizon, minimum=1)
+        horizon = self.effective_horizon(horizon)
         seed = _check_positive_int("seed", seed, minimum=0)
-        if horizon is None:
-            horizon = self.default_horizon
         return self.factory(validated, horizon, seed)
+
+    def effective_horizon(self, horizon: int | None = None) -> int | None:
+        """``horizon`` checked (an int >= 1 or None), or :attr:`default_horizon` if None."""
+        horizon = _check_positive_int("horizon", horizon, minimum=1)
+        return self.default_horizon if horizon is None else horizon
+
+    def declared_shape(self, options: BaseModel) -> tuple[int, int] | None:
+        """(obs_dim, action_dim) for validated ``options`` without building the env.
+
+        Known only for the default options of an env that declares its dims; else None.
+        """
+        if self.obs_dim is None or self.action_dim is None or options != self.options_model():
+            return None
+        return self.obs_dim, self.action_dim
 
 
 def _check_positive_int(what: str, value: Any, *, minimum: int) -> int | None:

@@ -1,0 +1,139 @@
+"""The SAC-LLE learner: the backbone's SAC step plus the LLE objectives (Algorithms 1-2).
+
+* Its own optimizer ("lle", Adam at lr_z) over the LLE encoder and the decoder A only,
+  registered with RLlib so its state is checkpointed with the learner.
+* Per SAC update (Algorithm 1, line "update z_LLE with eq. 3"): one L_rec step on the
+  minibatch's states.
+* ``lle_update``: the full LLE_Update (Algorithm 2) on a fresh batch of ``lle_batch_size``
+  states with their temporal neighbours: W by the LLE learner connector (eq. 1), then the z
+  loop on L_z + lambda_rec * L_rec (eqs. 2-3) with early stopping. The algorithm calls it
+  every ``lle_update_interval`` env steps through ``LearnerGroup.foreach_learner``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.columns import Columns
+from ray.rllib.utils.typing import ModuleID
+
+from rllib_models.lle import (
+    lle_embedding_loss,
+    minimize_with_early_stopping,
+    reconstruction_loss,
+)
+from rllib_models.lle_connector import (
+    LLE_NEIGHBOUR_MASK,
+    LLE_NEIGHBOUR_OBS,
+    LLE_WEIGHT_INFO,
+    LLE_WEIGHTS,
+    AddLLENeighbourColumns,
+)
+from rllib_models.sac_learner import BackboneSACLearner
+from rllib_models.sac_lle_module import SACLLERLModule
+
+
+class SACLLELearner(BackboneSACLearner):
+    def build(self) -> None:
+        super().build()
+        pieces = [p for p in self._learner_connector.connectors
+                  if isinstance(p, AddLLENeighbourColumns)]
+        if len(pieces) != 1:
+            raise ValueError("SACLLELearner needs exactly one AddLLENeighbourColumns piece "
+                             "in its learner connector (see BackboneSACConfig)")
+        self._lle_connector = pieces[0]
+
+    def configure_optimizers_for_module(self, module_id: ModuleID, config=None) -> None:
+        super().configure_optimizers_for_module(module_id, config)
+        module: SACLLERLModule = self._module[module_id].unwrapped()
+        params = module.lle_parameters()
+        self.register_optimizer(
+            module_id=module_id,
+            optimizer_name="lle",
+            optimizer=torch.optim.Adam(params),
+            params=params,
+            lr_or_lr_schedule=config.lle["lr_z"],
+        )
+
+    def _after_sac_step(self, module_id, module: SACLLERLModule, batch, stats) -> None:
+        lambda_rec = self.config.get_config_for_module(module_id).lle["lambda_rec"]
+        if lambda_rec == 0:
+            return  # the no_regularizer ablation: no eq.-3 term anywhere
+        obs = batch[Columns.OBS]
+        loss = lambda_rec * reconstruction_loss(obs, module.decoder(module.lle_embedding(obs)))
+        if not torch.isfinite(loss):
+            return
+        optimizer = self.get_optimizer(module_id, "lle")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        stats["lle_rec_loss"] = loss.detach()
+
+    def lle_update(
+        self,
+        *,
+        batch: dict[str, np.ndarray] | None = None,
+        episodes: list | None = None,
+        module_id: ModuleID = DEFAULT_MODULE_ID,
+    ) -> dict[str, float]:
+        """Algorithm 2 on ``batch`` (ring-buffer columns: obs, lle_neighbour_obs,
+        lle_neighbour_mask) or on ``episodes`` (through the full learner pipeline).
+        Returns the logged values (losses, iterations, seconds)."""
+        t0 = time.perf_counter()
+        config = self.config.get_config_for_module(module_id)
+        module: SACLLERLModule = self.module[module_id].unwrapped()
+        shared: dict[str, Any] = {}
+        if episodes is not None:
+            columns = self._learner_connector(
+                rl_module=self.module, batch={}, episodes=episodes, shared_data=shared,
+                metrics=self.metrics,
+            )[module_id]
+        else:
+            columns = self._lle_connector(
+                rl_module=self.module, batch={module_id: dict(batch)}, episodes=[],
+                shared_data=shared,
+            )[module_id]
+        x = torch.as_tensor(np.asarray(columns[Columns.OBS]), dtype=torch.float32)
+        x_n = torch.as_tensor(np.asarray(columns[LLE_NEIGHBOUR_OBS]), dtype=torch.float32)
+        mask = torch.as_tensor(np.asarray(columns[LLE_NEIGHBOUR_MASK]), dtype=torch.bool)
+        weights = torch.as_tensor(np.asarray(columns[LLE_WEIGHTS]), dtype=torch.float32)
+        b, k, dim = x_n.shape
+        lambda_rec = config.lle["lambda_rec"]
+        optimizer = self.get_optimizer(module_id, "lle")
+        parts: dict[str, torch.Tensor] = {}
+
+        def loss_fn() -> torch.Tensor:
+            # One encoder pass over the states and their neighbours (eq. 2 needs both).
+            z_all = module.lle_embedding(torch.cat([x, x_n.reshape(b * k, dim)]))
+            z, z_n = z_all[:b], z_all[b:].reshape(b, k, -1)
+            parts["loss_z"] = lle_embedding_loss(z, z_n, weights, mask)
+            parts["loss_rec"] = reconstruction_loss(x, module.decoder(z))
+            return parts["loss_z"] + lambda_rec * parts["loss_rec"]
+
+        def step_fn(loss: torch.Tensor) -> None:
+            if not torch.isfinite(loss):
+                return  # never write a non-finite step into the weights
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+        z_info = minimize_with_early_stopping(
+            loss_fn, step_fn, eps=config.lle["eps_z"], max_steps=config.lle["n_max_z"]
+        )
+        w_info = shared.get(LLE_WEIGHT_INFO, {})
+        result = {
+            "loss_w": w_info.get("loss_w", float("nan")),
+            "w_iterations": w_info.get("w_iterations", float("nan")),
+            "w_seconds": w_info.get("w_seconds", float("nan")),
+            "loss_z": float(parts["loss_z"].detach()),
+            "loss_rec": float(parts["loss_rec"].detach()),
+            "z_iterations": float(z_info.iterations),
+            "seconds": time.perf_counter() - t0,
+        }
+        self.metrics.log_dict(result, key=(module_id, "lle"), window=1)
+        return result
