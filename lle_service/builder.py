@@ -64,11 +64,9 @@ def _on_episode_end(*, episode, env_runner, metrics_logger, **kwargs) -> None:
         )
 
 
-def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
-    """The full RLlib config of one experiment's training run."""
-    method = METHODS[experiment.method]  # the schema admits only these names
-    register_env(RLLIB_ENV_NAME, rllib_env_creator)
-    protocol, sac, lle = experiment.protocol, experiment.sac, experiment.lle
+def model_config_for(experiment: Experiment) -> dict[str, Any]:
+    """The RLModule's model_config of an experiment (also used by benchmarks/)."""
+    method, sac, lle = METHODS[experiment.method], experiment.sac, experiment.lle
     model_config: dict[str, Any] = {
         "feature_dim": sac.feature_dim,
         "encoder_hidden": list(sac.encoder_hidden),
@@ -76,7 +74,6 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
         "critic_hidden": list(sac.critic_hidden),
         "initial_alpha": sac.initial_alpha,
     }
-    lle_settings = None
     if method.uses_lle:
         model_config.update(
             lle_encoder_hidden=list(sac.encoder_hidden),
@@ -85,15 +82,31 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
             token_size=lle.token_size,
             token_embed_dim=lle.token_embed_dim,
         )
-        lle_settings = {
-            "window": lle.window, "lr_w": lle.lr_w, "lr_z": lle.lr_z,
-            "eps_w": lle.eps_w, "eps_z": lle.eps_z,
-            "n_max_w": lle.n_max_w, "n_max_z": lle.n_max_z,
-            "lambda_rec": lle.lambda_rec if method.lambda_rec is None else method.lambda_rec,
-            "w_solver": lle.w_solver, "closed_form_reg": lle.closed_form_reg,
-            "batch_size": protocol.lle_batch_size,
-            "update_interval": lle.update_interval or protocol.lle_batch_size,
-        }
+    return model_config
+
+
+def lle_settings_for(experiment: Experiment) -> dict[str, Any] | None:
+    """The learner's LLE settings (None for methods without the LLE branch)."""
+    method, lle, protocol = METHODS[experiment.method], experiment.lle, experiment.protocol
+    if not method.uses_lle:
+        return None
+    return {
+        "window": lle.window, "lr_w": lle.lr_w, "lr_z": lle.lr_z,
+        "eps_w": lle.eps_w, "eps_z": lle.eps_z,
+        "n_max_w": lle.n_max_w, "n_max_z": lle.n_max_z,
+        "lambda_rec": lle.lambda_rec if method.lambda_rec is None else method.lambda_rec,
+        "w_solver": lle.w_solver, "closed_form_reg": lle.closed_form_reg,
+        "batch_size": protocol.lle_batch_size,
+        "update_interval": lle.update_interval or protocol.lle_batch_size,
+    }
+
+
+def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
+    """The full RLlib config of one experiment's training run."""
+    register_env(RLLIB_ENV_NAME, rllib_env_creator)
+    protocol, sac = experiment.protocol, experiment.sac
+    model_config = model_config_for(experiment)
+    lle_settings = lle_settings_for(experiment)
     config = (
         BackboneSACConfig()
         .environment(

@@ -80,12 +80,12 @@ def _cmd_envs(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    header = f"{'name':<22} {'family':<10} {'obs':>5} {'act':>4} {'horizon':>8}  description"
+    header = f"{'name':<32} {'family':<10} {'obs':>5} {'act':>4} {'horizon':>8}  description"
     print(header)
     print("-" * len(header))
     for r in rows:
         horizon = r.get("horizon")
-        print(f"{r['name']:<22} {r['family']:<10} {r['obs_dim']:>5} {r['action_dim']:>4} "
+        print(f"{r['name']:<32} {r['family']:<10} {r['obs_dim']:>5} {r['action_dim']:>4} "
               f"{horizon if horizon is not None else '-':>8}  {r.get('description', '')}")
     return 0
 

@@ -9,10 +9,12 @@ d = embedding dim. ``mask`` [B, K] bool marks the neighbour slots that exist; ma
 hold anything (zeros, the state itself, even NaN): every function here ignores them.
 
 Robustness contract (the project's standard): duplicate neighbours, neighbours equal to x,
-zero-variance dimensions, all-masked rows, K_valid = 1 and non-finite neighbours never produce
-non-finite weights or losses. A neighbour whose observation is non-finite is treated as masked
-(see :func:`valid_neighbour_mask`); a row with no valid neighbour gets all-zero weights and is
-left out of every loss (its constraint sum_j w_ij = 1 is infeasible: it has no term in eq. 1/2).
+zero-variance dimensions, singular neighbourhoods, all-masked rows, K_valid = 1 and non-finite
+observations never produce non-finite weights. The solvers treat a neighbour x_j with a
+non-finite x_j - x_i as masked (:func:`valid_neighbour_mask`); a row with no valid neighbour
+gets all-zero weights and is left out of every loss (its constraint sum_j w_ij = 1 is
+infeasible: it has no term in eq. 1/2). The losses are finite whenever the embeddings in valid
+slots are (keep NaN observations out of the encoder; that is the caller's business).
 """
 
 from __future__ import annotations
@@ -69,9 +71,10 @@ def temporal_window(n_before: Tensor, n_after: Tensor, window: int) -> tuple[Ten
         raise ValueError(f"window must be >= 1, got {window}")
     n_before = n_before.long().clamp(0, window - 1)
     n_after = n_after.long().clamp(0, window - 1)
-    # Window start s (relative to t): nominal -w//2; slide right so the end t+s+w-1 does not
-    # pass the episode's end (s <= n_after - (w-1)); slide left-bound last, so the start
-    # never precedes the episode's start (s >= -n_before) wins when the episode is too short.
+    # Window start s (relative to t): nominal -w//2; slide back so the end t+s+w-1 does not
+    # pass the episode's end (s <= n_after - (w-1)); then forward so the start does not
+    # precede the episode's start (s >= -n_before). Applied last, the start bound wins when
+    # the episode is too short for both, and the end is then cut by the mask.
     start = torch.full_like(n_before, -(window // 2))
     start = torch.minimum(start, n_after - (window - 1))
     start = torch.maximum(start, -n_before)  # s <= 0 <= s + w - 1 always holds (t is inside)
@@ -156,7 +159,8 @@ class SolveInfo:
     """What an early-stopped minimisation did (Algorithm 2's loops).
 
     iterations: optimisation steps taken (calls of the step); loss: the last evaluated loss,
-    i.e. the loss just before the final step, as Algorithm 2 evaluates it; initial_loss: the
+    i.e. the loss just before the final step, as Algorithm 2 evaluates it (the W solver's
+    losses are L_W, eq. 1, summed over states, computed in float64); initial_loss: the
     first evaluated loss (before any step); stop_reason: "patience" (loss decrease < eps
     `patience` times in a row), "max_steps", or "nonfinite" (loss was NaN/inf: stopped
     without stepping on it).
@@ -197,7 +201,7 @@ def minimize_with_early_stopping(
     steps = 0
     for _ in range(max_steps):
         loss_t = loss_fn()
-        curr = float(loss_t.detach())  # one host sync per iteration: the test needs a number
+        curr = float(loss_t.detach())  # one host sync per iteration: the stopping test needs it
         if steps == 0:
             first = curr
         if not math.isfinite(curr):
@@ -315,7 +319,7 @@ def solve_weights_closed_form(
     summing to one over valid neighbours, masked entries 0, rows with no valid neighbour 0.
 
     C = (X_N - x)(X_N - x)^T [B, K, K], C += (reg + floor) * trace(C) * I, then
-    w = C^-1 1 / (1^T C^-1 1), batched with torch.linalg.solve. With reg = 0 this is the
+    w = C^-1 1 / (1^T C^-1 1), batched with torch.linalg.solve(_ex). With reg = 0 this is the
     exact constrained least-squares minimiser of eq. 1 (up to ``floor``).
 
     Robustness: C and the solve are float64 (C squares the data: a float32 Gram of close
@@ -337,7 +341,9 @@ def solve_weights_closed_form(
         diag_add = torch.where(trace > 0, (reg + floor) * trace, torch.full_like(trace, floor))
         eye = torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
         gram = gram + eye * (diag_add[:, None] * vf + (1.0 - vf))[:, :, None]
-        sol = torch.linalg.solve(gram, vf[:, :, None]).squeeze(-1)  # C^-1 1; 0 on masked
+        # solve_ex: torch.linalg.solve's LU without raising on a (theoretically impossible:
+        # C is positive definite) singular row; _finite_or_uniform below catches such a row.
+        sol = torch.linalg.solve_ex(gram, vf[:, :, None], check_errors=False)[0].squeeze(-1)
         total = sol.sum(dim=-1, keepdim=True)  # 1^T C^-1 1 > 0 (C positive definite)
         total = torch.where(total != 0, total, torch.ones_like(total))
         # Exact sum-to-one in the output dtype (rounding of the cast), then the safety net.
@@ -422,11 +428,16 @@ def local_reconstruction_error(
        embedding to satisfy. Weights are fit in EMBEDDING space, as the paper says.
     3. err_i = mean over the d dims of (z_i - sum_j v_ij z_j)^2.
 
-    It is informative only when k < d + 1 (else an affine combination of k points can
-    reproduce almost any z_i). ``normalize=True`` divides by the embeddings' mean per-dim
+    It is informative only when k <= d: k neighbours span an affine subspace of dimension
+    k - 1, which reproduces any z_i once k - 1 >= d. ``normalize=True`` divides by the embeddings' mean per-dim
     variance, making the metric invariant to a global rescaling of the embedding (a plain
     MSE rewards an embedding for being small). Queries are processed ``chunk_size`` rows at a
-    time, so memory is O(chunk_size * N) rather than O(N^2).
+    time, so memory is O(chunk_size * N) rather than O(N^2). Distances are float64; a
+    non-finite observation entry is read as 0 for the neighbour search only; a state with a
+    non-finite embedding gets a non-finite error (it is not hidden).
+
+    The paper's figure caption cites "Eq. 3" for this metric, but its text describes the
+    neighbour reconstruction above; we follow the text.
     """
     n_states = obs.shape[0]
     if embeddings.shape[0] != n_states:

@@ -138,8 +138,12 @@ class AddLLENeighbourColumns(ConnectorV2):
             if self.w_solver:
                 weights, info = self.solve_weights(obs, neighbours, mask)
                 self.add_n_batch_items(batch, LLE_WEIGHTS, weights, n, sa_episode)
-                if shared_data is not None:
-                    shared_data[LLE_WEIGHT_INFO] = info
+                if shared_data is not None:  # one report over all episodes
+                    total = shared_data.setdefault(
+                        LLE_WEIGHT_INFO, {"loss_w": 0.0, "w_iterations": 0.0, "w_seconds": 0.0})
+                    total["loss_w"] += info["loss_w"]
+                    total["w_seconds"] += info["w_seconds"]
+                    total["w_iterations"] = max(total["w_iterations"], info["w_iterations"])
 
     def _complete_module_batch(self, columns: dict, shared_data: dict | None) -> None:
         obs = np.asarray(columns[Columns.OBS], np.float32)

@@ -7,9 +7,9 @@ does not fit (DESIGN.md §4, §7):
   optimizer owns the reward encoder and both Q heads (the representation is trained by
   the critic loss); the actor optimizer owns only the actor head (it sees detached
   features); a third owns log(alpha).
-* ``_update``: one SAC step per minibatch in CleanRL's order: critic step; every
-  ``policy_frequency``-th critic step, ``policy_frequency`` actor and alpha steps; a Polyak
-  step of the targets every ``target_network_frequency`` critic steps. RLlib's stock hook
+* ``_update``: one SAC step per minibatch (``rllib_models.sac_update.sac_update``, in
+  CleanRL's order), including a Polyak step of the targets every
+  ``target_network_frequency`` critic steps. RLlib's stock hook
   (``after_gradient_based_update``) does one target update per ``update()`` call, which
   with 1,000 minibatches per call silently turns 1,000 target updates into one.
 * ``after_gradient_based_update``: logs the minibatch means once per ``update()`` call
@@ -30,15 +30,14 @@ from ray.rllib.core.columns import Columns
 from ray.rllib.core.learner.learner import Learner
 from ray.rllib.utils.typing import ModuleID
 
-from rllib_models.sac_losses import (
-    actor_loss,
-    alpha_loss,
-    critic_loss,
-    polyak_update,
-    soft_td_target,
-    squashed_gaussian_sample,
-)
 from rllib_models.sac_module import SACBackboneRLModule
+from rllib_models.sac_update import (
+    SACCounters,
+    SACHyperparameters,
+    SACOptimizers,
+    make_adam,
+    sac_update,
+)
 
 COUNTERS_STATE_KEY = "backbone_sac_counters"
 
@@ -46,10 +45,11 @@ COUNTERS_STATE_KEY = "backbone_sac_counters"
 class BackboneSACLearner(SACTorchLearner):
     def build(self) -> None:
         super().build()
-        # Per module: SAC steps done, used for the policy and target periods.
-        self._num_critic_updates: dict[ModuleID, int] = {}
-        self._num_target_updates: dict[ModuleID, int] = {}
-        self._num_skipped_updates: dict[ModuleID, int] = {}
+        # Per module: lifetime counters (the policy and target periods count critic
+        # updates), and the update's settings and optimizers, resolved on first use.
+        self._counters: dict[ModuleID, SACCounters] = {}
+        self._hyperparameters: dict[ModuleID, SACHyperparameters] = {}
+        self._optimizers: dict[ModuleID, SACOptimizers] = {}
         # Minibatch statistics summed as tensors (no host sync on the hot path) and
         # logged once per update() call.
         self._stat_sums: dict[ModuleID, dict[str, torch.Tensor]] = {}
@@ -65,7 +65,7 @@ class BackboneSACLearner(SACTorchLearner):
             self.register_optimizer(
                 module_id=module_id,
                 optimizer_name=name,
-                optimizer=torch.optim.Adam(params),
+                optimizer=make_adam(params, lr),
                 params=params,
                 lr_or_lr_schedule=lr,
             )
@@ -82,88 +82,36 @@ class BackboneSACLearner(SACTorchLearner):
         return {}, loss_per_module, {}
 
     def _sac_step(self, module_id: ModuleID, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """One SAC update on one minibatch; returns the critic loss (detached)."""
+        """One SAC update on one minibatch (rllib_models.sac_update); returns the critic loss."""
         config = self.config.get_config_for_module(module_id)
         module: SACBackboneRLModule = self.module[module_id].unwrapped()
-        critic_opt = self.get_optimizer(module_id, "critic")
-        obs, actions = batch[Columns.OBS], batch[Columns.ACTIONS]
-        rewards, next_obs = batch[Columns.REWARDS], batch[Columns.NEXT_OBS]
-        terminateds = batch[Columns.TERMINATEDS]
-        stats: dict[str, torch.Tensor] = {}
-
-        # Critic (and, through it, the shared encoder).
-        alpha = module.log_alpha.detach().exp()
-        with torch.no_grad():
-            next_mean, next_log_std = module.policy(module.features(next_obs))
-            next_actions, next_logp = squashed_gaussian_sample(next_mean, next_log_std)
-            target = soft_td_target(
-                rewards, terminateds, module.target_q_min(next_obs, next_actions),
-                next_logp, alpha, config.gamma,
+        if module_id not in self._hyperparameters:
+            self._hyperparameters[module_id] = SACHyperparameters(
+                gamma=config.gamma, tau=config.tau, policy_frequency=config.policy_frequency,
+                target_network_frequency=config.target_network_frequency,
+                target_entropy=self._target_entropy(module, config),
+                autotune_alpha=config.autotune_alpha,
             )
-        features = module.features(obs)
-        q1, q2 = module.q_values(features, actions)
-        loss_q = critic_loss(q1, q2, target)
-        if not torch.isfinite(loss_q):
-            # A NaN/inf reward or an exploded target: skip the step instead of writing
-            # NaN into the weights and the Adam moments.
-            self._num_skipped_updates[module_id] = self._num_skipped_updates.get(module_id, 0) + 1
-            return loss_q.detach()
-        critic_opt.zero_grad(set_to_none=True)
-        loss_q.backward()
-        critic_opt.step()
-        n = self._num_critic_updates[module_id] = self._num_critic_updates.get(module_id, 0) + 1
-        stats.update(critic_loss=loss_q.detach(), q_mean=q1.detach().mean(),
-                     target_q_mean=target.mean())
-
-        # Actor and alpha, delayed (CleanRL's policy_frequency with compensation).
-        if n % config.policy_frequency == 0:
-            actor_opt = self.get_optimizer(module_id, "actor")
-            alpha_opt = self.get_optimizer(module_id, "alpha")
-            target_entropy = self._target_entropy(module, config)
-            # The critic step's features, detached: the actor never trains the
-            # representation, and the (expensive, for attention fusion) forward is reused.
-            features = features.detach()
-            q_head_params = module.q_head_parameters()
-            for _ in range(config.policy_frequency):
-                mean, log_std = module.policy(features)
-                pi_actions, logp = squashed_gaussian_sample(mean, log_std)
-                # Gradients flow into the actor through the actions only.
-                for p in q_head_params:
-                    p.requires_grad_(False)
-                q1_pi, q2_pi = module.q_values(features, pi_actions)
-                for p in q_head_params:
-                    p.requires_grad_(True)
-                loss_pi = actor_loss(logp, torch.min(q1_pi, q2_pi), alpha)
-                actor_opt.zero_grad(set_to_none=True)
-                loss_pi.backward()
-                actor_opt.step()
-                if config.autotune_alpha:
-                    loss_alpha = alpha_loss(module.log_alpha, logp, target_entropy)
-                    alpha_opt.zero_grad(set_to_none=True)
-                    loss_alpha.backward()
-                    alpha_opt.step()
-                    alpha = module.log_alpha.detach().exp()
-                    stats["alpha_loss"] = loss_alpha.detach()
-            stats.update(actor_loss=loss_pi.detach(), entropy=-logp.detach().mean())
-        stats["alpha"] = alpha
-
-        # Targets: one Polyak step per target period, counted in critic updates.
-        if n % config.target_network_frequency == 0:
-            online, target_params = [], []
-            for main_net, target_net in module.get_target_network_pairs():
-                online += list(main_net.parameters())
-                target_params += list(target_net.parameters())
-            polyak_update(online, target_params, config.tau)
-            self._num_target_updates[module_id] = self._num_target_updates.get(module_id, 0) + 1
-
+            self._optimizers[module_id] = SACOptimizers(
+                critic=self.get_optimizer(module_id, "critic"),
+                actor=self.get_optimizer(module_id, "actor"),
+                alpha=self.get_optimizer(module_id, "alpha"),
+            )
+        counters = self._counters.setdefault(module_id, SACCounters())
+        stats = sac_update(
+            module, self._optimizers[module_id], self._hyperparameters[module_id], counters,
+            batch[Columns.OBS], batch[Columns.ACTIONS], batch[Columns.REWARDS],
+            batch[Columns.NEXT_OBS], batch[Columns.TERMINATEDS],
+        )
+        if not stats:
+            return torch.tensor(float("nan"))
         self._after_sac_step(module_id, module, batch, stats)
-
         sums = self._stat_sums.setdefault(module_id, {})
         counts = self._stat_counts.setdefault(module_id, {})
         for key, value in stats.items():
             sums[key] = sums[key] + value if key in sums else value
             counts[key] = counts.get(key, 0) + 1
-        return loss_q.detach()
+        return stats["critic_loss"]
 
     def _after_sac_step(
         self,
@@ -179,7 +127,7 @@ class BackboneSACLearner(SACTorchLearner):
         # Learner's hook (lr schedules), deliberately not DQNLearner's per-call target
         # update: ours runs per minibatch in _sac_step.
         Learner.after_gradient_based_update(self, timesteps=timesteps)
-        for module_id in self._num_critic_updates.keys() | self._num_skipped_updates.keys():
+        for module_id, counters in self._counters.items():
             sums = self._stat_sums.get(module_id, {})
             counts = self._stat_counts.get(module_id, {})
             means = {k: (v / counts[k]).item() for k, v in sums.items()}
@@ -187,9 +135,9 @@ class BackboneSACLearner(SACTorchLearner):
             # Lifetime counters: reduced by max, so the iteration reports the latest.
             self.metrics.log_dict(
                 {
-                    "num_critic_updates": self._num_critic_updates.get(module_id, 0),
-                    "num_target_updates": self._num_target_updates.get(module_id, 0),
-                    "num_skipped_updates": self._num_skipped_updates.get(module_id, 0),
+                    "num_critic_updates": counters.critic_updates,
+                    "num_target_updates": counters.target_updates,
+                    "num_skipped_updates": counters.skipped_updates,
                 },
                 key=module_id,
                 reduce="max",
@@ -199,17 +147,11 @@ class BackboneSACLearner(SACTorchLearner):
 
     def get_state(self, *args, **kwargs) -> dict:
         state = super().get_state(*args, **kwargs)
-        state[COUNTERS_STATE_KEY] = {
-            "critic": dict(self._num_critic_updates),
-            "target": dict(self._num_target_updates),
-            "skipped": dict(self._num_skipped_updates),
-        }
+        state[COUNTERS_STATE_KEY] = {mid: vars(c).copy() for mid, c in self._counters.items()}
         return state
 
     def set_state(self, state: dict) -> None:
         counters = state.get(COUNTERS_STATE_KEY)
-        if counters:
-            self._num_critic_updates = dict(counters["critic"])
-            self._num_target_updates = dict(counters["target"])
-            self._num_skipped_updates = dict(counters["skipped"])
+        if counters is not None:
+            self._counters = {mid: SACCounters(**c) for mid, c in counters.items()}
         super().set_state({k: v for k, v in state.items() if k != COUNTERS_STATE_KEY})

@@ -22,11 +22,6 @@ from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.utils.typing import ModuleID
 
-from rllib_models.lle import (
-    lle_embedding_loss,
-    minimize_with_early_stopping,
-    reconstruction_loss,
-)
 from rllib_models.lle_connector import (
     LLE_NEIGHBOUR_MASK,
     LLE_NEIGHBOUR_OBS,
@@ -34,7 +29,9 @@ from rllib_models.lle_connector import (
     LLE_WEIGHTS,
     AddLLENeighbourColumns,
 )
+from rllib_models.lle_update import lle_embedding_update, lle_reconstruction_step
 from rllib_models.sac_learner import BackboneSACLearner
+from rllib_models.sac_update import make_adam
 from rllib_models.sac_lle_module import SACLLERLModule
 
 
@@ -55,24 +52,18 @@ class SACLLELearner(BackboneSACLearner):
         self.register_optimizer(
             module_id=module_id,
             optimizer_name="lle",
-            optimizer=torch.optim.Adam(params),
+            optimizer=make_adam(params, config.lle["lr_z"]),
             params=params,
             lr_or_lr_schedule=config.lle["lr_z"],
         )
 
     def _after_sac_step(self, module_id, module: SACLLERLModule, batch, stats) -> None:
-        lambda_rec = self.config.get_config_for_module(module_id).lle["lambda_rec"]
-        if lambda_rec == 0:
-            return  # the no_regularizer ablation: no eq.-3 term anywhere
-        obs = batch[Columns.OBS]
-        loss = lambda_rec * reconstruction_loss(obs, module.decoder(module.lle_embedding(obs)))
-        if not torch.isfinite(loss):
-            return
-        optimizer = self.get_optimizer(module_id, "lle")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        stats["lle_rec_loss"] = loss.detach()
+        loss = lle_reconstruction_step(
+            module, self.get_optimizer(module_id, "lle"), batch[Columns.OBS],
+            self.config.get_config_for_module(module_id).lle["lambda_rec"],
+        )
+        if loss is not None:
+            stats["lle_rec_loss"] = loss
 
     def lle_update(
         self,
@@ -102,37 +93,17 @@ class SACLLELearner(BackboneSACLearner):
         x_n = torch.as_tensor(np.asarray(columns[LLE_NEIGHBOUR_OBS]), dtype=torch.float32)
         mask = torch.as_tensor(np.asarray(columns[LLE_NEIGHBOUR_MASK]), dtype=torch.bool)
         weights = torch.as_tensor(np.asarray(columns[LLE_WEIGHTS]), dtype=torch.float32)
-        b, k, dim = x_n.shape
-        lambda_rec = config.lle["lambda_rec"]
-        optimizer = self.get_optimizer(module_id, "lle")
-        parts: dict[str, torch.Tensor] = {}
-
-        def loss_fn() -> torch.Tensor:
-            # One encoder pass over the states and their neighbours (eq. 2 needs both).
-            z_all = module.lle_embedding(torch.cat([x, x_n.reshape(b * k, dim)]))
-            z, z_n = z_all[:b], z_all[b:].reshape(b, k, -1)
-            parts["loss_z"] = lle_embedding_loss(z, z_n, weights, mask)
-            parts["loss_rec"] = reconstruction_loss(x, module.decoder(z))
-            return parts["loss_z"] + lambda_rec * parts["loss_rec"]
-
-        def step_fn(loss: torch.Tensor) -> None:
-            if not torch.isfinite(loss):
-                return  # never write a non-finite step into the weights
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-
-        z_info = minimize_with_early_stopping(
-            loss_fn, step_fn, eps=config.lle["eps_z"], max_steps=config.lle["n_max_z"]
+        z_result = lle_embedding_update(
+            module, self.get_optimizer(module_id, "lle"), x, x_n, mask, weights,
+            lambda_rec=config.lle["lambda_rec"], eps=config.lle["eps_z"],
+            max_steps=config.lle["n_max_z"],
         )
         w_info = shared.get(LLE_WEIGHT_INFO, {})
         result = {
             "loss_w": w_info.get("loss_w", float("nan")),
             "w_iterations": w_info.get("w_iterations", float("nan")),
             "w_seconds": w_info.get("w_seconds", float("nan")),
-            "loss_z": float(parts["loss_z"].detach()),
-            "loss_rec": float(parts["loss_rec"].detach()),
-            "z_iterations": float(z_info.iterations),
+            **z_result,
             "seconds": time.perf_counter() - t0,
         }
         self.metrics.log_dict(result, key=(module_id, "lle"), window=1)

@@ -30,6 +30,16 @@ from lle_service.envs import (
 
 GYM_ENVS = ["Pendulum-v1", "InvertedPendulum-v5", "HalfCheetah-v5"]
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DOCS = os.path.join(REPO_ROOT, "docs", "environments.md")
+# Measured flat obs dims (object-state + robot0_proprio-state; the latter is 50 for the Panda);
+# every task has a 7-d action (OSC_POSE 6 + gripper 1).
+ROBOSUITE_OBS_DIMS = {
+    "Lift": 60, "Stack": 73,
+    "NutAssembly": 78, "NutAssemblySingle": 65, "NutAssemblySquare": 64, "NutAssemblyRound": 64,
+    "PickPlace": 106, "PickPlaceSingle": 65, "PickPlaceCan": 64, "PickPlaceBread": 64,
+    "PickPlaceMilk": 64, "PickPlaceCereal": 64,
+}  # fmt: skip
+ROBOSUITE_TASKS = list(ROBOSUITE_OBS_DIMS)
 
 # check_env warnings that are not ours to fix: gymnasium.make wraps its envs (TimeLimit, ...), and
 # Pendulum / InvertedPendulum declare their stock torque ranges ([-2, 2], [-3, 3]), which check_env
@@ -66,15 +76,26 @@ def lift():
     env.close()
 
 
+@pytest.fixture(scope="module", params=ROBOSUITE_TASKS)
+def robosuite_task(request):
+    """One instance per robosuite task (horizon 20), shared by the per-task tests."""
+    env = make_env(request.param, horizon=20, seed=0)
+    yield request.param, env
+    env.close()
+
+
 # ---------------------------------------------------------------- registry
 
 
 def test_registry_contents_and_specs():
-    assert set(GYM_ENVS + ["Lift"]) <= set(known_env_names())
+    assert set(GYM_ENVS + ROBOSUITE_TASKS) <= set(known_env_names())
+    assert [n for n in known_env_names() if get_env_spec(n).family == "robosuite"] == (
+        ROBOSUITE_TASKS
+    )
     assert known_env_names() == list(ENV_REGISTRY)
     for name, spec in ENV_REGISTRY.items():
         assert isinstance(spec, EnvSpec) and spec.name == name
-        assert spec.family in ("gymnasium", "robosuite")
+        assert spec.family in ("gymnasium", "robosuite", "dexgym")
         assert spec.description
         model = spec.options_model
         assert issubclass(model, pydantic.BaseModel)
@@ -84,8 +105,10 @@ def test_registry_contents_and_specs():
             assert field.description, f"{name}: option {field_name!r} is undocumented"
         if spec.family == "gymnasium":
             assert spec.default_horizon is None
+            assert spec.obs_dim is None  # cheap to build: described by construction
         else:
-            assert spec.default_horizon == 1000
+            assert spec.default_horizon == {"robosuite": 1000, "dexgym": 75}[spec.family]
+            assert spec.obs_dim is not None and spec.action_dim is not None
     lift_fields = get_env_spec("Lift").options_model.model_fields
     assert {"robot", "obs_keys", "reward_shaping", "control_freq"} <= set(lift_fields)
     defaults = get_env_spec("Lift").options_model()
@@ -127,23 +150,26 @@ def test_bad_option_value_and_bad_horizon_or_seed():
 
 
 def test_import_does_not_import_robosuite_or_print():
+    """Importing the registry imports no simulator package (robosuite, mujoco, and not
+    gymnasium_robotics, whose import registers its suite and prints), and prints nothing."""
     code = textwrap.dedent(
         """
         import sys
         import lle_service.envs
-        print("ROBOSUITE_IMPORTED" if "robosuite" in sys.modules else "ROBOSUITE_NOT_IMPORTED")
+        print(sorted(m for m in ("robosuite", "mujoco", "gymnasium_robotics") if m in sys.modules))
         """
     )
     proc = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=120
     )
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == "ROBOSUITE_NOT_IMPORTED"
+    assert proc.stdout.strip() == "[]"
     assert proc.stderr == ""
 
 
 def test_robosuite_is_quiet_and_leaves_gymnasium_mujoco_working():
-    """Making Lift prints nothing, keeps MUJOCO_GL as it was, and HalfCheetah still works after."""
+    """Making Lift prints nothing, keeps MUJOCO_GL as it was, and HalfCheetah and a catch task
+    (which print nothing either) still work after it in the same process."""
     code = textwrap.dedent(
         """
         import json, os, sys
@@ -154,12 +180,15 @@ def test_robosuite_is_quiet_and_leaves_gymnasium_mujoco_working():
         lift.step(lift.action_space.sample())
         lift.close()
         after = os.environ.get("MUJOCO_GL")
-        cheetah = make_env("HalfCheetah-v5", seed=0)
-        obs, _ = cheetah.reset()
-        obs2, *_ = cheetah.step(cheetah.action_space.sample())
-        cheetah.close()
+        dims = []
+        for name in ("HalfCheetah-v5", "BlockCatchUnderarm-v0"):
+            env = make_env(name, seed=0)
+            obs, _ = env.reset()
+            obs2, *_ = env.step(env.action_space.sample())
+            env.close()
+            dims.append(int(obs2.shape[0]))
         sys.stdout.write(json.dumps({"robosuite": "robosuite" in sys.modules, "before": before,
-                                     "after": after, "dim": int(obs2.shape[0])}))
+                                     "after": after, "dims": dims}))
         """
     )
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
@@ -170,7 +199,7 @@ def test_robosuite_is_quiet_and_leaves_gymnasium_mujoco_working():
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == "", proc.stderr
     result = json.loads(proc.stdout)  # nothing but our JSON on stdout
-    assert result == {"robosuite": True, "before": None, "after": None, "dim": 17}
+    assert result == {"robosuite": True, "before": None, "after": None, "dims": [17, 140]}
 
 
 # ---------------------------------------------------------------- every env
@@ -256,6 +285,31 @@ def test_gymnasium_seeding():
         e.close()
 
 
+def test_describe_every_env_is_cheap_and_has_the_cli_keys():
+    """Listing all envs (``lle-service envs``) uses the declared dims: no simulator starts."""
+    code = textwrap.dedent(
+        """
+        import json, sys, time
+        from lle_service.envs import describe_env, known_env_names
+        start = time.monotonic()
+        rows = [describe_env(n) for n in known_env_names()]
+        heavy = sorted(m for m in ("robosuite", "gymnasium_robotics") if m in sys.modules)
+        sys.stdout.write(json.dumps({"rows": rows, "heavy": heavy,
+                                     "seconds": time.monotonic() - start}))
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["heavy"] == [] and result["seconds"] < 10
+    rows = result["rows"]
+    assert [r["name"] for r in rows] == known_env_names()
+    keys = ["name", "family", "obs_dim", "action_dim", "horizon", "description"]
+    assert all(list(r) == keys for r in rows)
+
+
 def test_describe_gymnasium_env():
     assert describe_env("HalfCheetah-v5") == {
         "name": "HalfCheetah-v5",
@@ -265,6 +319,113 @@ def test_describe_gymnasium_env():
         "horizon": 1000,
         "description": get_env_spec("HalfCheetah-v5").description,
     }
+
+
+# ---------------------------------------------------------------- every robosuite task
+
+
+def test_robosuite_task_dims_match_the_table_and_the_declared_dims(robosuite_task):
+    name, env = robosuite_task
+    assert env.observation_space.shape == (ROBOSUITE_OBS_DIMS[name],)
+    assert env.action_space.shape == (7,)
+    assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
+    spec = get_env_spec(name)
+    assert (spec.obs_dim, spec.action_dim) == (ROBOSUITE_OBS_DIMS[name], 7)
+    described = describe_env(name)
+    assert (described["obs_dim"], described["action_dim"], described["horizon"]) == (
+        ROBOSUITE_OBS_DIMS[name], 7, 1000,
+    )  # fmt: skip
+    # object-state leads, robot0_proprio-state (50) follows, as the obs_keys default says
+    raw_obs = env.raw_env._get_observations(force_update=True)
+    assert raw_obs["object-state"].size + 50 == ROBOSUITE_OBS_DIMS[name]
+    assert raw_obs["robot0_proprio-state"].size == 50
+
+
+def test_robosuite_task_passes_check_env_without_warnings(robosuite_task):
+    _, env = robosuite_task
+    assert env.unwrapped is env
+    _assert_spaces_ok(env)
+    assert _check_env_warnings(env) == []
+
+
+def test_robosuite_task_reset_seeds(robosuite_task):
+    _, env = robosuite_task
+    first, _ = env.reset(seed=21)
+    again, _ = env.reset(seed=21)
+    other, _ = env.reset(seed=22)
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first, other)
+
+
+def test_robosuite_task_horizon_is_truncated_never_terminated(robosuite_task):
+    _, env = robosuite_task
+    obs, _ = env.reset(seed=3)
+    for t in range(1, 21):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        _assert_obs_ok(env, obs)
+        assert type(reward) is float
+        assert terminated is False
+        assert truncated is (t == 20)
+        assert type(info["is_success"]) is bool
+
+
+def test_robosuite_protocol_horizons():
+    """The robosuite protocol's 500 steps and the default protocol's (robosuite's own) 1000."""
+    assert get_env_spec("PickPlaceCan").default_horizon == 1000
+    env = make_env("PickPlaceCan", horizon=500, seed=0)
+    try:
+        assert env.horizon == 500 and env.raw_env.horizon == 500
+        env.reset()
+        for t in range(1, 501):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            assert terminated is False
+            assert truncated is (t == 500)
+    finally:
+        env.close()
+    env = make_env("NutAssemblyRound", seed=0)
+    assert env.horizon == 1000 and env.raw_env.horizon == 1000
+    env.close()
+
+
+def test_robosuite_single_object_variants_choose_the_object_from_the_seed():
+    """PickPlaceSingle / NutAssemblySingle pick their object per reset from the task RNG, so
+    equal constructor seeds give equal first observations and other seeds other ones."""
+    for name in ("PickPlaceSingle", "NutAssemblySingle"):
+        envs = [make_env(name, horizon=5, seed=s) for s in (7, 7, 8)]
+        try:
+            first = [e.reset()[0] for e in envs]
+            np.testing.assert_array_equal(first[0], first[1])
+            assert not np.array_equal(first[0], first[2])
+        finally:
+            for e in envs:
+                e.close()
+
+
+# ---------------------------------------------------------------- the documented dims table
+
+
+def _documented_dims() -> dict[str, tuple[str, int, int, int]]:
+    """Rows ``| `name` | family | obs | action | horizon |`` of docs/environments.md's table."""
+    rows = {}
+    with open(DOCS, encoding="utf-8") as f:
+        for line in f:
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if len(cells) >= 5 and cells[0].startswith("`") and cells[2].isdigit():
+                rows[cells[0].strip("`")] = (cells[1], int(cells[2]), int(cells[3]),
+                                             int(cells[4]))  # fmt: skip
+    return rows
+
+
+def test_docs_table_lists_every_registered_env_with_its_dims():
+    documented = _documented_dims()
+    assert sorted(documented) == sorted(known_env_names())
+    for name in known_env_names():
+        row = describe_env(name)
+        assert documented[name] == (
+            row["family"], row["obs_dim"], row["action_dim"], row["horizon"]
+        ), name
+    for name, obs_dim in ROBOSUITE_OBS_DIMS.items():
+        assert documented[name][1] == obs_dim
 
 
 # ---------------------------------------------------------------- robosuite Lift
@@ -387,3 +548,46 @@ def test_specs_pickle():
     env = pickle.loads(pickle.dumps(get_env_spec("Pendulum-v1"))).make(horizon=3)
     assert env.horizon == 3
     env.close()
+
+
+# ---------------------------------------------------------------- Ray env runners
+
+
+@pytest.mark.integration
+def test_robosuite_env_steps_inside_a_ray_env_runner_process(ray_local):
+    """A robosuite task samples in a remote RLlib env runner (another process), headless; its
+    import leaves MUJOCO_GL as the process had it, and a catch task still works there after."""
+    from ray.rllib.algorithms.sac import SACConfig
+    from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+    from ray.tune.registry import register_env
+
+    from lle_service.builder import RLLIB_ENV_NAME, rllib_env_creator
+
+    register_env(RLLIB_ENV_NAME, rllib_env_creator)
+    config = SACConfig().environment(
+        env=RLLIB_ENV_NAME, env_config={"name": "PickPlaceCan", "options": {}, "horizon": 5}
+    )
+    runner = ray_local.remote(num_cpus=1)(SingleAgentEnvRunner).remote(config=config)
+
+    def probe(_runner):
+        gl_after_robosuite = os.environ.get("MUJOCO_GL", "<unset>")
+        catch = make_env("BlockCatchOverarm-v0", horizon=3, seed=0)
+        catch.reset()
+        obs, *_ = catch.step(catch.action_space.sample())
+        catch.close()
+        return os.getpid(), gl_after_robosuite, int(obs.shape[0])
+
+    try:
+        episodes = ray_local.get(runner.sample.remote(num_timesteps=12, random_actions=True))
+        pid, gl, catch_dim = ray_local.get(runner.apply.remote(probe))
+    finally:
+        ray_local.kill(runner)
+    assert pid != os.getpid()
+    assert gl == os.environ.get("MUJOCO_GL", "<unset>")
+    assert catch_dim == 140
+    assert sum(len(e) for e in episodes) == 12
+    done = [e for e in episodes if e.is_done]
+    assert len(done) == 2 and all(e.is_truncated and not e.is_terminated for e in done)
+    assert done[0].get_observations().shape == (6, 64)
+    # (the runner's vector env hands infos back as numpy scalars)
+    assert isinstance(done[0].get_infos(-1)["is_success"], (bool, np.bool_))

@@ -139,14 +139,12 @@ def test_project_sum_to_one_is_the_euclidean_projection():
     p = project_sum_to_one(w, mask)
     _assert_valid_weights(p, mask, atol=1e-6)
     # The correction w - p is constant across a row's valid entries (normal of the plane).
-    delta = (w - p)[mask[:, :] & mask.any(-1, keepdim=True)]
     for i in range(6):
         d = (w[i] - p[i])[mask[i]]
         if d.numel():
             torch.testing.assert_close(d, d[0].expand_as(d))
     assert p[2].tolist() == [0.0, 0.0, 0.0, 1.0]  # K_valid = 1
     torch.testing.assert_close(project_sum_to_one(p, mask), p)  # idempotent
-    assert delta.numel() > 0
 
 
 def test_lle_weight_loss_by_hand_and_ignores_masked_garbage():
@@ -171,6 +169,10 @@ def test_gradient_descent_matches_closed_form_on_random_neighbourhoods():
     w_cf = solve_weights_closed_form(x, nb, m, reg=1e-9)
     w_gd, info = solve_weights_gradient_descent(x, nb, m, lr=10.0, eps=0.0, max_steps=400)
     assert info.iterations == 400 and info.loss < info.initial_loss
+    # SolveInfo's losses are eq. 1 summed over states: the initial one is L_W at W = 1/K
+    assert info.initial_loss == pytest.approx(
+        lle_weight_loss(x, nb, torch.full_like(w_gd, 0.25), m).item(), rel=1e-5)
+    assert info.loss == pytest.approx(lle_weight_loss(x, nb, w_cf, m).item(), rel=1e-4)
     torch.testing.assert_close(w_gd, w_cf, atol=2e-5, rtol=0)
     # ... and the converged GD is genuinely different from its 1/K start.
     assert (w_gd - 0.25).abs().max() > 0.1
@@ -460,8 +462,10 @@ def test_local_reconstruction_error_with_duplicate_states():
     assert local_reconstruction_error(obs, z_det, k=5, reg=1e-9).max() < 1e-8
     assert local_reconstruction_error(obs, z, k=5).mean() > 1e-2
     # normalize makes it invariant to a global scale of the embedding
-    torch.testing.assert_close(local_reconstruction_error(obs, 7.0 * z, k=5, normalize=True),
-                               local_reconstruction_error(obs, z, k=5, normalize=True))
+    err_n = local_reconstruction_error(obs, z, k=5, normalize=True)
+    torch.testing.assert_close(local_reconstruction_error(obs, 7.0 * z, k=5, normalize=True), err_n)
+    torch.testing.assert_close(
+        err_n, local_reconstruction_error(obs, z, k=5) / z.var(0, unbiased=False).mean())
     # degenerate sizes
     assert local_reconstruction_error(obs[:1], z[:1], k=5).tolist() == [0.0]
     assert torch.isfinite(local_reconstruction_error(obs[:3], z[:3], k=5)).all()

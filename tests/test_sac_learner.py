@@ -75,8 +75,8 @@ def test_targets_move_exactly_once_per_target_period(ray_local, period, minibatc
                 torch.testing.assert_close(
                     gap, torch.full_like(gap, 0.9 ** expected_updates), rtol=1e-5, atol=1e-6
                 )
-        assert learner._num_target_updates.get(DEFAULT_MODULE_ID, 0) == expected_updates
-        assert learner._num_critic_updates[DEFAULT_MODULE_ID] == minibatches
+        assert learner._counters[DEFAULT_MODULE_ID].target_updates == expected_updates
+        assert learner._counters[DEFAULT_MODULE_ID].critic_updates == minibatches
     finally:
         algo.stop()
 
@@ -117,7 +117,12 @@ def test_inference_module_has_only_encoder_and_actor_and_stays_in_sync(ray_local
         names = {name.split(".")[0] for name, _ in env_module.named_parameters()}
         assert names == {"encoder", "actor"}
         assert env_module.inference_only
-        algo.training_step()  # one update, then a weight sync
+        # Learner and env runner share one process: the env runner acts with the learner's
+        # own parameter tensors (no weight sync needed), also right after an update.
+        learner_params = dict(module_of(algo).named_parameters())
+        for name, param in env_module.named_parameters():
+            assert param.data_ptr() == learner_params[name].data_ptr(), name
+        algo.training_step()
         learner_state = module_of(algo).state_dict()
         for name, tensor in env_module.state_dict().items():
             torch.testing.assert_close(tensor, learner_state[name])
@@ -135,7 +140,7 @@ def test_non_finite_reward_skips_the_update_and_keeps_weights_finite(ray_local):
         results = algo.learner_group.update(batch=batch_of(algo, 16, rewards), minibatch_size=16)
         assert all(torch.equal(a, b) for a, b in zip(before, params(module.q1)))
         assert all(torch.isfinite(p).all() for p in module.parameters())
-        assert learner_of(algo)._num_skipped_updates[DEFAULT_MODULE_ID] == 1
+        assert learner_of(algo)._counters[DEFAULT_MODULE_ID].skipped_updates == 1
         del results
     finally:
         algo.stop()

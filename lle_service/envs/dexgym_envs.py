@@ -83,7 +83,8 @@ def describe_task(task: TaskId) -> str:
     }[task.scene]
     return (
         f"Shadow Hands, {task.object_kind}, {scene}, {task.reward_type} reward; "
-        f"{obs_dim}-d obs (+ goal), {action_dim}-d action."
+        f"{obs_dim}-d obs (observation {obs_dim - _GOAL_DIM} + goal {_GOAL_DIM}), "
+        f"{action_dim}-d action."
     )
 
 

@@ -35,6 +35,7 @@ from .tasks import (
     TIMESTEP,
 )
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 REWARD_TYPES = ("dense", "sparse")
 TARGET_ROTATIONS = ("xyz", "z", "ignore")
 #: The constant goal orientation of ``target_rotation="ignore"`` (rotation distance is then 0).
@@ -98,7 +99,9 @@ def random_rotation(rng: np.random.Generator, axis: np.ndarray | None = None) ->
 
 
 def _unbounded_box(dim: int) -> spaces.Box:
-    return spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+    """A float32 Box with bounds +-float32 max: any finite value is inside (check_env warns
+    about infinite bounds, and a non-finite observation is then outside the space)."""
+    return spaces.Box(-FLOAT32_MAX, FLOAT32_MAX, shape=(dim,), dtype=np.float32)
 
 
 class CatchEnv(gym.Env):
@@ -240,8 +243,11 @@ class CatchEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Reset the simulation (§8), then sample the goal (§7); returns ``(obs, {})``."""
+        del options  # the tasks take no reset options
         super().reset(seed=seed)
         for _ in range(MAX_RESET_ATTEMPTS):
             if self._reset_simulation():
@@ -250,13 +256,15 @@ class CatchEnv(gym.Env):
             raise RuntimeError(
                 f"the simulation diverged in {MAX_RESET_ATTEMPTS} consecutive resets"
             )
-        self.goal = self._sample_goal()
+        self.goal = self.sample_goal()
         self.data.mocap_pos[self._target_mocap] = self.goal[:3]
         self.data.mocap_quat[self._target_mocap] = self.goal[3:]
         mujoco.mj_kinematics(self.model, self.data)  # place the marker (cosmetic)
         return self._get_obs(), {}
 
-    def step(self, action: np.ndarray):
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Absolute control of every actuator for 20 substeps (§6.1, §10)."""
         if self.goal is None:
             raise gym.error.ResetNeeded("call reset() before step()")
@@ -312,8 +320,12 @@ class CatchEnv(gym.Env):
             mujoco.mj_forward(self.model, self.data)
         return not any(self.data.warning[w].number for w in _DIVERGENCE_WARNINGS)
 
-    def _sample_goal(self) -> np.ndarray:
-        """Uniform in the box whose centre is farther from the object (ties: box 2), §7."""
+    def sample_goal(self) -> np.ndarray:
+        """A goal for the object's current position (§7), drawn from ``self.np_random``.
+
+        The position is uniform in the goal box whose centre is farther from the object (ties:
+        box 2); the orientation follows ``target_rotation``. ``reset`` calls this after settling.
+        """
         position = self.data.qpos[self._obj_qpos][:3]
         centre_1, centre_2 = self._goal_boxes.mean(axis=2)
         box = self._goal_boxes[

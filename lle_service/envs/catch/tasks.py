@@ -40,10 +40,6 @@ HAND_JOINTS: tuple[str, ...] = (
     "LFJ4", "LFJ3", "LFJ2", "LFJ1", "LFJ0",
     "THJ4", "THJ3", "THJ2", "THJ1", "THJ0",
 )  # fmt: skip
-#: The 20 finger/wrist actuators of one hand (§5): the distal J0 joints are tendon-coupled.
-HAND_ACTUATORS: tuple[str, ...] = tuple(
-    j for j in HAND_JOINTS if j not in ("FFJ0", "MFJ0", "RFJ0", "LFJ0")
-)
 
 
 @dataclass(frozen=True)
@@ -279,11 +275,6 @@ class TaskId:
     scene: str
     object_kind: str
     reward_type: str
-
-    @property
-    def sparse(self) -> bool:
-        """Whether the reward is the sparse success - 1."""
-        return self.reward_type == "sparse"
 
 
 _SCENE_ID_PART = {
