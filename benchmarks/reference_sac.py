@@ -71,6 +71,7 @@ class ReferenceSAC:
             target_entropy=-float(self.module.action_dim) if target_entropy == "auto"
             else float(target_entropy),
             autotune_alpha=sac.autotune_alpha,
+            auxiliary_weight=sac.auxiliary.weight,
         )
         self.counters = SACCounters()
         if self.lle:

@@ -74,6 +74,12 @@ def model_config_for(experiment: Experiment) -> dict[str, Any]:
         "critic_hidden": list(sac.critic_hidden),
         "initial_alpha": sac.initial_alpha,
     }
+    if method.auxiliary:
+        model_config.update(
+            auxiliary=method.auxiliary,
+            auxiliary_settings=sac.auxiliary.model_dump(exclude={"weight"}),
+            gamma=sac.gamma,
+        )
     if method.uses_lle:
         model_config.update(
             lle_encoder_hidden=list(sac.encoder_hidden),
@@ -144,6 +150,7 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
             buffer_capacity=sac.buffer_size,
             autotune_alpha=sac.autotune_alpha,
             lle=lle_settings,
+            auxiliary_weight=sac.auxiliary.weight,
             n_step=1,
         )
         .reporting(

@@ -163,8 +163,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Modules that add their own subcommands: each has ``add_commands(subparsers)``, which
+#: registers parsers whose ``func(args) -> int`` runs the command (imports stay lazy).
+COMMAND_MODULES: list[str] = []
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    import importlib
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).add_commands(sub)
+    args = parser.parse_args(argv)
     return args.func(args)
 
 

@@ -187,6 +187,15 @@ class Protocol(StrictModel):
 # --------------------------------------------------------------------------------------
 
 
+class AuxiliarySettings(StrictModel):
+    """The auxiliary-loss baselines' settings (methods sac_recon, sac_next, ...)."""
+
+    weight: NonNegativeFloat = Field(
+        1.0, description="Weight of the auxiliary loss in the critic loss."
+    )
+    hidden: PositiveInt = Field(256, description="Width of the auxiliary networks' MLPs.")
+
+
 class SACSettings(StrictModel):
     """SAC hyperparameters shared by both protocols, the backbone's sizes, and how the
     run is laid out on Ray."""
@@ -213,6 +222,7 @@ class SACSettings(StrictModel):
     num_envs_per_env_runner: PositiveInt = Field(
         1, description="Vectorised envs per env runner."
     )
+    auxiliary: AuxiliarySettings = Field(default_factory=AuxiliarySettings)
     torch_threads: PositiveInt = Field(
         1,
         description="torch intra-op threads per process. One is fastest for these "

@@ -19,6 +19,8 @@ class Method:
     joint: bool = False
     #: Forces lambda_rec (the no-regularizer ablation sets it to 0).
     lambda_rec: float | None = None
+    #: An auxiliary-loss baseline (rllib_models.aux_losses) added to the critic loss.
+    auxiliary: str | None = None
 
     @property
     def uses_lle(self) -> bool:

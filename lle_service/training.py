@@ -203,6 +203,9 @@ def train(
                 for key in _LEARNER_METRICS:
                     if key in learner:
                         row[f"learner/{key}"] = float(learner[key])
+                for key, value in learner.items():  # auxiliary losses, logged as aux/<name>
+                    if key.startswith("aux/"):
+                        row[key] = float(value)
                 for key, value in result.get("lle", {}).items():
                     row[f"lle/{key}"] = float(value)
                 if eval_every and steps - last_eval_at >= eval_every and steps < total:

@@ -82,6 +82,9 @@ class BackboneSACConfig(SACConfig):
         # SAC-LLE settings (None = plain SAC): window, lr_w, lr_z, eps_w, eps_z, n_max_w,
         # n_max_z, lambda_rec, w_solver, closed_form_reg, batch_size, update_interval.
         self.lle: dict[str, Any] | None = None
+        # Weight of an auxiliary-loss baseline's loss in the critic loss (if the module
+        # has one, see rllib_models.aux_losses).
+        self.auxiliary_weight = 1.0
         # The stock EpisodeReplayBuffer is not created (our ring buffer replaces it).
         self.replay_buffer_config = {
             "type": "EpisodeReplayBuffer",
@@ -101,6 +104,7 @@ class BackboneSACConfig(SACConfig):
         buffer_capacity: int | None = None,
         autotune_alpha: bool | None = None,
         lle: dict[str, Any] | None = None,
+        auxiliary_weight: float | None = None,
         **kwargs: Any,
     ) -> "BackboneSACConfig":
         super().training(**kwargs)
@@ -112,6 +116,7 @@ class BackboneSACConfig(SACConfig):
             ("buffer_capacity", buffer_capacity),
             ("autotune_alpha", autotune_alpha),
             ("lle", lle),
+            ("auxiliary_weight", auxiliary_weight),
         ):
             if value is not None:
                 setattr(self, name, value)

@@ -91,6 +91,7 @@ class BackboneSACLearner(SACTorchLearner):
                 target_network_frequency=config.target_network_frequency,
                 target_entropy=self._target_entropy(module, config),
                 autotune_alpha=config.autotune_alpha,
+                auxiliary_weight=config.auxiliary_weight,
             )
             self._optimizers[module_id] = SACOptimizers(
                 critic=self.get_optimizer(module_id, "critic"),

@@ -31,6 +31,7 @@ from ray.rllib.core.learner.utils import make_target_network
 from ray.rllib.core.rl_module.apis import InferenceOnlyAPI, QNetAPI, TargetNetworkAPI
 from ray.rllib.core.rl_module.torch.torch_rl_module import TorchRLModule
 
+from rllib_models.aux_losses import make_auxiliary_loss
 from rllib_models.sac_losses import bounded_log_std
 
 DEFAULT_MODEL_CONFIG: dict[str, Any] = {
@@ -87,6 +88,12 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
             self.log_alpha = nn.Parameter(
                 torch.tensor(math.log(float(cfg["initial_alpha"])), dtype=torch.float32)
             )
+            if cfg.get("auxiliary"):
+                self.auxiliary = make_auxiliary_loss(
+                    cfg["auxiliary"], obs_dim=self.obs_dim, action_dim=self.action_dim,
+                    feature_dim=feature_dim, gamma=float(cfg.get("gamma", 0.99)),
+                    settings=dict(cfg.get("auxiliary_settings") or {}),
+                )
 
     # ---- representation --------------------------------------------------------------
 
@@ -131,6 +138,8 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
         """What the critic loss trains: the representation and the Q heads."""
         params = [p for name in self.representation_names
                   for p in getattr(self, name).parameters()]
+        # An auxiliary loss is added to the critic loss: its networks train with it.
+        params += list(self.auxiliary.parameters()) if hasattr(self, "auxiliary") else []
         return params + self.q_head_parameters()
 
     def actor_parameters(self) -> list[nn.Parameter]:
@@ -163,7 +172,7 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
 
     def get_non_inference_attributes(self) -> list[str]:
         targets = [f"target_{name}" for name in (*self.representation_names, "q1", "q2")]
-        return ["q1", "q2", "log_alpha", *targets]
+        return ["q1", "q2", "log_alpha", "auxiliary", *targets]
 
     def make_target_networks(self) -> None:
         for name in (*self.representation_names, "q1", "q2"):

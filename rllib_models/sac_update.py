@@ -32,6 +32,7 @@ class SACHyperparameters:
     target_network_frequency: int
     target_entropy: float
     autotune_alpha: bool
+    auxiliary_weight: float = 1.0
 
 
 @dataclass
@@ -92,12 +93,21 @@ def sac_update(
     features = module.features(obs)
     q1, q2 = module.q_values(features, actions)
     loss_q = critic_loss(q1, q2, target)
-    if not torch.isfinite(loss_q):
+    loss = loss_q
+    auxiliary = getattr(module, "auxiliary", None)
+    if auxiliary is not None:  # a baseline's auxiliary loss on z = e_r(x), added here
+        aux_loss, aux_stats = auxiliary(module=module, z=features, obs=obs, actions=actions,
+                                        rewards=rewards, next_obs=next_obs)
+        loss = loss_q + hp.auxiliary_weight * aux_loss
+        stats.update(aux_stats)
+    if not torch.isfinite(loss):
         counters.skipped_updates += 1
-        return stats
+        return {}
     optimizers.critic.zero_grad(set_to_none=True)
-    loss_q.backward()
+    loss.backward()
     optimizers.critic.step()
+    if auxiliary is not None:
+        auxiliary.after_update(module)
     counters.critic_updates += 1
     n = counters.critic_updates
     stats.update(critic_loss=loss_q.detach(), q_mean=q1.detach().mean(),
