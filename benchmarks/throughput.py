@@ -84,17 +84,19 @@ def run_rllib(case: str, method: str, token_size: int, steps: int) -> dict:
     try:
         def counts(result):
             return (result[ENV_RUNNER_RESULTS][NUM_ENV_STEPS_SAMPLED_LIFETIME],
-                    result.get(NUM_UPDATES_LIFETIME, 0))
+                    result.get(NUM_UPDATES_LIFETIME, 0),
+                    result.get("lle", {}).get("seconds_total", 0.0))
 
-        steps0, updates0 = counts(algo.train())  # the random warm-up
+        steps0, updates0, lle0 = counts(algo.train())  # the random warm-up
         t0 = time.perf_counter()
         done_steps = done_updates = 0
+        lle_seconds = 0.0
         while done_steps < steps:
-            s, u = counts(algo.train())
-            done_steps, done_updates = s - steps0, u - updates0
+            s, u, lle = counts(algo.train())
+            done_steps, done_updates, lle_seconds = s - steps0, u - updates0, lle - lle0
         seconds = time.perf_counter() - t0
         return {"env_steps": done_steps, "updates": done_updates, "seconds": seconds,
-                "buffer_bytes": algo.replay.nbytes}
+                "lle_seconds": lle_seconds, "buffer_bytes": algo.replay.nbytes}
     finally:
         algo.stop()
         ray.shutdown()
@@ -124,7 +126,8 @@ def measure(path: str, args: argparse.Namespace, steps: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--case", choices=sorted(CASES), required=True)
-    parser.add_argument("--method", choices=["sac", "sac_lle"], default="sac")
+    parser.add_argument("--method", default="sac",
+                        help="method name (sac, sac_lle, or any other method of the schema)")
     parser.add_argument("--repeats", type=int, default=3, help="measurements per path")
     parser.add_argument("--steps", type=int, default=None, help="measured env steps per run")
     parser.add_argument("--token-size", type=int, default=8,

@@ -309,6 +309,8 @@ class BackboneSAC(SAC):
             )]
             self.metrics.log_dict(results[0], key="lle", window=1)
             self.metrics.log_value(("lle", "num_updates"), 1, reduce="lifetime_sum")
+            self.metrics.log_value(("lle", "seconds_total"), results[0]["seconds"],
+                                   reduce="lifetime_sum")
 
     def get_state(self, *args, **kwargs) -> dict:
         state = super().get_state(*args, **kwargs)

@@ -1,0 +1,80 @@
+"""Cost of each method against plain SAC on our RLlib path, measured in one run.
+
+    python benchmarks/method_cost.py --case pendulum --methods sac sac_lle [--token-size 8]
+
+Each measurement runs in a fresh subprocess (benchmarks/throughput.py's RLlib worker); the
+methods alternate in round-robin order over the repeats. Prints env steps/s and updates/s
+per method, the LLE update's share of the wall time, and one line per method:
+
+    ratio sac_lle/sac env_steps_per_s: 0.87
+
+(The paper's A100 table: SAC 34, SAC+reconstruction 32, SPR 27, LLE 25 training steps/s.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+THROUGHPUT = REPO / "benchmarks" / "throughput.py"
+
+
+def measure(case: str, method: str, token_size: int, steps: int | None) -> dict:
+    cmd = [sys.executable, str(THROUGHPUT), "--worker", "rllib", "--case", case,
+           "--method", method, "--token-size", str(token_size)]
+    if steps:
+        cmd += ["--steps", str(steps)]
+    env = {**os.environ, "RAY_DISABLE_USAGE_STATS": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        sys.exit(f"{method} worker failed:\n{proc.stderr[-4000:]}")
+    r = json.loads(lines[-1][len("RESULT "):])
+    r["env_steps_per_s"] = r["env_steps"] / r["seconds"]
+    r["updates_per_s"] = r["updates"] / r["seconds"]
+    r["lle_share"] = r.get("lle_seconds", 0.0) / r["seconds"]
+    return r
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--case", default="pendulum", choices=["pendulum", "halfcheetah", "lift"])
+    parser.add_argument("--methods", nargs="+", default=["sac", "sac_lle"])
+    parser.add_argument("--token-size", type=int, default=8,
+                        help="attention token size for sac_lle (8: CPU preset, 1: paper)")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=None, help="measured env steps per run")
+    args = parser.parse_args()
+    if "sac" not in args.methods:
+        args.methods.insert(0, "sac")
+    print(f"case={args.case} methods={args.methods} token_size={args.token_size} "
+          f"repeats={args.repeats}", flush=True)
+    results: dict[str, list[dict]] = {m: [] for m in args.methods}
+    for rep in range(args.repeats):
+        order = args.methods[rep % len(args.methods):] + args.methods[: rep % len(args.methods)]
+        for method in order:
+            r = measure(args.case, method, args.token_size, args.steps)
+            results[method].append(r)
+            print(f"  repeat {rep} {method:14s} env_steps/s {r['env_steps_per_s']:7.1f}  "
+                  f"updates/s {r['updates_per_s']:7.1f}  LLE share {100 * r['lle_share']:4.1f}%",
+                  flush=True)
+    med = {m: {k: statistics.median(r[k] for r in rs)
+               for k in ("env_steps_per_s", "updates_per_s", "lle_share")}
+           for m, rs in results.items()}
+    for m, s in med.items():
+        print(f"median {m:14s} env_steps/s {s['env_steps_per_s']:7.1f}  updates/s "
+              f"{s['updates_per_s']:7.1f}  LLE share {100 * s['lle_share']:4.1f}%")
+    for m in args.methods:
+        if m != "sac":
+            ratio = med[m]["env_steps_per_s"] / med["sac"]["env_steps_per_s"]
+            print(f"ratio {m}/sac env_steps_per_s: {ratio:.2f}")
+
+
+if __name__ == "__main__":
+    main()
