@@ -169,6 +169,9 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
         .debugging(seed=experiment.seed, log_level="ERROR")
     )
     config.torch_threads = sac.torch_threads  # read by _on_environment_created
+    # One training_step() call per iteration's worth of cycles (metrics reduced once).
+    config.cycles_per_training_step = max(
+        1, experiment.tracking.log_every_env_steps // protocol.train_every)
     return config
 
 

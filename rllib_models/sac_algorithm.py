@@ -17,6 +17,7 @@ One training step is one protocol cycle:
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -31,11 +32,7 @@ from ray.rllib.utils.metrics import (
     ENV_RUNNER_RESULTS,
     ENV_RUNNER_SAMPLING_TIMER,
     LEARNER_RESULTS,
-    LEARNER_UPDATE_TIMER,
     NUM_ENV_STEPS_SAMPLED_LIFETIME,
-    REPLAY_BUFFER_ADD_DATA_TIMER,
-    REPLAY_BUFFER_SAMPLE_TIMER,
-    SYNCH_WORKER_WEIGHTS_TIMER,
     TIMERS,
 )
 
@@ -79,6 +76,8 @@ class BackboneSACConfig(SACConfig):
         self.autotune_alpha = True
         # torch intra-op threads in each env-runner process (set by a callback).
         self.torch_threads = 1
+        # Protocol cycles per training_step() call (see BackboneSAC.training_step).
+        self.cycles_per_training_step = 1
         # SAC-LLE settings (None = plain SAC): window, lr_w, lr_z, eps_w, eps_z, n_max_w,
         # n_max_z, lambda_rec, w_solver, closed_form_reg, batch_size, update_interval.
         self.lle: dict[str, Any] | None = None
@@ -150,7 +149,7 @@ class BackboneSACConfig(SACConfig):
     def validate(self) -> None:
         super().validate()
         for name in ("train_every", "gradient_steps", "policy_frequency",
-                     "target_network_frequency", "buffer_capacity"):
+                     "target_network_frequency", "buffer_capacity", "cycles_per_training_step"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -216,29 +215,39 @@ class BackboneSAC(SAC):
         return spaces[DEFAULT_MODULE_ID]
 
     def _sample(self, num_steps: int, random_actions: bool) -> int:
-        """Collect about ``num_steps`` env steps into the ring buffer; returns how many."""
+        """Collect about ``num_steps`` env steps into the ring buffer; returns how many.
+        The env runners' metrics stay with them until ``_collect_metrics``."""
         group = self.env_runner_group
-        with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
-            if group.num_remote_workers() == 0:
-                runner = group.local_env_runner
-                episodes = runner.sample(num_timesteps=num_steps, random_actions=random_actions)
-                runner_metrics = [runner.get_metrics()]
-            else:
-                per_runner = math.ceil(num_steps / group.num_remote_workers())
-                results = group.foreach_env_runner(
-                    lambda er: (
-                        er.sample(num_timesteps=per_runner, random_actions=random_actions),
-                        er.get_metrics(),
-                    ),
-                    local_env_runner=False,
-                    timeout_seconds=self.config.sample_timeout_s,
-                )
-                episodes = [e for sampled, _ in results for e in sampled]
-                runner_metrics = [m for _, m in results]
+        if group.num_remote_workers() == 0:
+            episodes = group.local_env_runner.sample(
+                num_timesteps=num_steps, random_actions=random_actions)
+        else:
+            per_runner = math.ceil(num_steps / group.num_remote_workers())
+            episodes = [e for sampled in group.foreach_env_runner(
+                lambda er: er.sample(num_timesteps=per_runner, random_actions=random_actions),
+                local_env_runner=False,
+                timeout_seconds=self.config.sample_timeout_s,
+            ) for e in sampled]
+        bounds = (self._action_low, self._action_high) if random_actions else (None, None)
+        return self.replay.add_episodes(episodes, *bounds)
+
+    def _collect_metrics(self, learner_updated: bool) -> None:
+        """Reduce the env runners' and the learner's metrics of this training step once
+        and merge them into the algorithm's (per cycle, this cost ~5% of a UTD-1 step)."""
+        group = self.env_runner_group
+        if group.num_remote_workers() == 0:
+            runner_metrics = [group.local_env_runner.get_metrics()]
+        else:
+            runner_metrics = group.foreach_env_runner(
+                lambda er: er.get_metrics(), local_env_runner=False,
+                timeout_seconds=self.config.sample_timeout_s)
         self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
-        with self.metrics.log_time((TIMERS, REPLAY_BUFFER_ADD_DATA_TIMER)):
-            bounds = (self._action_low, self._action_high) if random_actions else (None, None)
-            return self.replay.add_episodes(episodes, *bounds)
+        if learner_updated:
+            learner_results = [r.get() for r in self.learner_group.foreach_learner(
+                lambda learner: learner.metrics.reduce())]
+            self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
+        self.metrics.log_value(NUM_UPDATES_LIFETIME, self._num_updates, reduce="max")
+        self.metrics.log_value(BUFFER_SIZE, len(self.replay), window=1)
 
     def _train_batch(self, num_items: int) -> MultiAgentBatch:
         sampled = self.replay.sample(num_items)
@@ -254,43 +263,47 @@ class BackboneSAC(SAC):
         return MultiAgentBatch({DEFAULT_MODULE_ID: columns}, env_steps=num_items)
 
     def training_step(self) -> None:
+        """The warm-up, or ``cycles_per_training_step`` protocol cycles.
+
+        A cycle is exactly the protocol's (``train_every`` env steps with the current
+        policy, then ``gradient_steps`` updates, then LLE updates that fell due, then a
+        weight sync unless the weights are shared); running several per call only
+        amortises RLlib's per-call metric reductions over them.
+        """
         config: BackboneSACConfig = self.config
         warmup_left = config.num_steps_sampled_before_learning_starts - self.replay.num_added
         if warmup_left > 0:
-            self._sample(warmup_left, random_actions=True)
-            self.metrics.log_value(BUFFER_SIZE, len(self.replay), window=1)
+            with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
+                self._sample(warmup_left, random_actions=True)
+            self._collect_metrics(learner_updated=False)
             return
 
-        self._sample(config.train_every, random_actions=False)
-
-        with self.metrics.log_time((TIMERS, REPLAY_BUFFER_SAMPLE_TIMER)):
+        sample_s = update_s = 0.0
+        for _ in range(config.cycles_per_training_step):
+            t0 = time.perf_counter()
+            self._sample(config.train_every, random_actions=False)
+            t1 = time.perf_counter()
             batch = self._train_batch(config.gradient_steps * config.train_batch_size_per_learner)
-        with self.metrics.log_time((TIMERS, LEARNER_UPDATE_TIMER)):
-            learner_results = self.learner_group.update(
+            self.learner_group.update(
                 batch=batch,
                 minibatch_size=config.train_batch_size_per_learner,
                 num_epochs=1,
                 shuffle_batch_per_epoch=False,
-                timesteps={
-                    NUM_ENV_STEPS_SAMPLED_LIFETIME: self.metrics.peek(
-                        (ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME), default=0
-                    )
-                },
+                timesteps={NUM_ENV_STEPS_SAMPLED_LIFETIME: self.replay.num_added},
+                _no_metrics_reduce=True,
             )
-        self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
-        self._num_updates += config.gradient_steps
-        self.metrics.log_value(NUM_UPDATES_LIFETIME, self._num_updates, reduce="max")
-        self.metrics.log_value(BUFFER_SIZE, len(self.replay), window=1)
-
-        if config.lle:
-            self._lle_updates_due()
-
-        if not self._weights_shared:
-            with self.metrics.log_time((TIMERS, SYNCH_WORKER_WEIGHTS_TIMER)):
+            self._num_updates += config.gradient_steps
+            if config.lle:
+                self._lle_updates_due()
+            if not self._weights_shared:
                 self.env_runner_group.sync_weights(
-                    from_worker_or_learner_group=self.learner_group,
-                    inference_only=True,
-                )
+                    from_worker_or_learner_group=self.learner_group, inference_only=True)
+            sample_s += t1 - t0
+            update_s += time.perf_counter() - t1
+        # Seconds per training step spent sampling and updating (incl. LLE updates).
+        self.metrics.log_value((TIMERS, "cycles_sampling_s"), sample_s, window=1)
+        self.metrics.log_value((TIMERS, "cycles_update_s"), update_s, window=1)
+        self._collect_metrics(learner_updated=True)
 
     def _lle_updates_due(self) -> None:
         """Algorithm 1: an LLE_Update every ``update_interval`` env steps, each on a fresh

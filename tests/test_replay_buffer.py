@@ -122,7 +122,9 @@ def test_buffer_holds_exactly_what_pendulum_produced(ray_local):
         "protocol": {"preset": "default", "learning_starts": 300, "batch_size": 32},
         "sac": {"feature_dim": 16, "encoder_hidden": [32], "actor_hidden": [32],
                 "critic_hidden": [32]},
-        "stop": {"env_steps": 600}, "tracking": {"enabled": False},
+        "stop": {"env_steps": 600},
+        # One protocol cycle (1 env step, 1 update) per training_step() call.
+        "tracking": {"enabled": False, "log_every_env_steps": 1},
     })
     config = build_algorithm_config(exp)
     algo = config.build_algo()

@@ -26,7 +26,8 @@ def build_algo(**protocol):
         "env": "Pendulum-v1", "method": "sac", "seed": 0,
         "protocol": {"preset": "default", "learning_starts": 64, "batch_size": 16, **protocol},
         "sac": {**SMALL_NETS, "tau": 0.1},
-        "stop": {"env_steps": 1000}, "tracking": {"enabled": False},
+        "stop": {"env_steps": 1000},
+        "tracking": {"enabled": False, "log_every_env_steps": 1},  # 1 cycle per training_step
     })
     algo = build_algorithm_config(exp).build_algo()
     algo.training_step()  # random warm-up fills the buffer

@@ -38,7 +38,8 @@ def lle_experiment(method: str = "sac_lle", **overrides) -> Experiment:
                      "lle_batch_size": 64},
         "sac": SMALL,
         "lle": {"token_size": 2, "n_max_w": 20, "n_max_z": 10, "update_interval": 50},
-        "stop": {"env_steps": 400}, "tracking": {"enabled": False},
+        "stop": {"env_steps": 400},
+        "tracking": {"enabled": False, "log_every_env_steps": 1},  # 1 cycle per training_step
     }
     for key, value in overrides.items():
         data[key] = {**data.get(key, {}), **value} if isinstance(value, dict) else value
