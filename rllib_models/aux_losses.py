@@ -248,9 +248,9 @@ class DBCLoss(AuxiliaryLoss):
         mu, raw_sigma = self.transition(torch.cat([z, actions], dim=-1)).chunk(2, dim=-1)
         return mu, self.MIN_SIGMA + (self.MAX_SIGMA - self.MIN_SIGMA) * torch.sigmoid(raw_sigma)
 
-    def forward(self, *, module: nn.Module, z: torch.Tensor, obs: torch.Tensor,
-                actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
-                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def losses(self, module: nn.Module, z: torch.Tensor, actions: torch.Tensor,
+               rewards: torch.Tensor, next_obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The three scalar losses {bisim, transition, reward}, with their graphs."""
         mu, sigma = self.next_latent(z, actions)
         j = torch.randperm(z.shape[0], device=z.device)
         mu_t, sigma_t = mu.detach(), sigma.detach()
@@ -263,7 +263,12 @@ class DBCLoss(AuxiliaryLoss):
         transition = (0.5 * ((next_z - mu) / sigma).pow(2) + sigma.log()).mean()
         sampled_next = mu + sigma * torch.randn_like(sigma)
         reward = F.mse_loss(self.reward_model(sampled_next).squeeze(-1), rewards)
-        loss = bisim + transition + reward
-        return loss, {f"aux/{self.name}": loss.detach(), "aux/dbc_bisim": bisim.detach(),
-                      "aux/dbc_transition": transition.detach(),
-                      "aux/dbc_reward": reward.detach()}
+        return {"bisim": bisim, "transition": transition, "reward": reward}
+
+    def forward(self, *, module: nn.Module, z: torch.Tensor, obs: torch.Tensor,
+                actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
+                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        parts = self.losses(module, z, actions, rewards, next_obs)
+        loss = parts["bisim"] + parts["transition"] + parts["reward"]
+        stats = {f"aux/dbc_{key}": value.detach() for key, value in parts.items()}
+        return loss, {f"aux/{self.name}": loss.detach(), **stats}

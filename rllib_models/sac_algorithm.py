@@ -177,6 +177,8 @@ class BackboneSAC(SAC):
         )
         self._num_updates = 0
         self._lle_updated_at = config.num_steps_sampled_before_learning_starts
+        # True after a restore without the buffer: the warm-up refill acts with the policy.
+        self._refill_with_policy = False
         self._weights_shared = self._share_weights_with_local_env_runner()
 
     def _share_weights_with_local_env_runner(self) -> bool:
@@ -243,8 +245,11 @@ class BackboneSAC(SAC):
                 timeout_seconds=self.config.sample_timeout_s)
         self.metrics.aggregate(runner_metrics, key=ENV_RUNNER_RESULTS)
         if learner_updated:
-            learner_results = [r.get() for r in self.learner_group.foreach_learner(
-                lambda learner: learner.metrics.reduce())]
+            def reduce(learner):
+                learner.flush_stats()
+                return learner.metrics.reduce()
+
+            learner_results = [r.get() for r in self.learner_group.foreach_learner(reduce)]
             self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
         self.metrics.log_value(NUM_UPDATES_LIFETIME, self._num_updates, reduce="max")
         self.metrics.log_value(BUFFER_SIZE, len(self.replay), window=1)
@@ -274,7 +279,7 @@ class BackboneSAC(SAC):
         warmup_left = config.num_steps_sampled_before_learning_starts - self.replay.num_added
         if warmup_left > 0:
             with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
-                self._sample(warmup_left, random_actions=True)
+                self._sample(warmup_left, random_actions=not self._refill_with_policy)
             self._collect_metrics(learner_updated=False)
             return
 
@@ -336,6 +341,13 @@ class BackboneSAC(SAC):
     def set_state(self, state: dict) -> None:
         super().set_state(state)
         self._num_updates = state.get("num_sac_updates", self._num_updates)
-        self._lle_updated_at = state.get("lle_updated_at", self._lle_updated_at)
         if "transition_buffer" in state:
             self.replay.set_state(state["transition_buffer"])
+            self._lle_updated_at = state.get("lle_updated_at", self._lle_updated_at)
+        elif "num_sac_updates" in state:
+            # A checkpoint without the buffer (store_buffer_in_checkpoints=False): the
+            # buffer starts empty and is refilled with `learning_starts` env steps of the
+            # restored policy (not uniform-random actions: the policy is trained), then
+            # updates resume. The LLE schedule counts the new buffer's steps, as at setup.
+            self._refill_with_policy = True
+            self._lle_updated_at = self.config.num_steps_sampled_before_learning_starts

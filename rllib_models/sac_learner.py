@@ -23,11 +23,13 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 
 from ray.rllib.algorithms.sac.torch.sac_torch_learner import SACTorchLearner
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.learner.learner import Learner
+from ray.rllib.policy.sample_batch import MultiAgentBatch
 from ray.rllib.utils.typing import ModuleID
 
 from rllib_models.sac_module import SACBackboneRLModule
@@ -40,6 +42,9 @@ from rllib_models.sac_update import (
 )
 
 COUNTERS_STATE_KEY = "backbone_sac_counters"
+#: The columns one SAC step reads (DESIGN.md §7 batches carry exactly these).
+_SAC_COLUMNS = (Columns.OBS, Columns.ACTIONS, Columns.REWARDS, Columns.NEXT_OBS,
+                Columns.TERMINATEDS)
 
 
 class BackboneSACLearner(SACTorchLearner):
@@ -128,6 +133,10 @@ class BackboneSACLearner(SACTorchLearner):
         # Learner's hook (lr schedules), deliberately not DQNLearner's per-call target
         # update: ours runs per minibatch in _sac_step.
         Learner.after_gradient_based_update(self, timesteps=timesteps)
+
+    def flush_stats(self) -> None:
+        """Log the means of the minibatch statistics since the last flush, and the
+        lifetime counters, into ``self.metrics`` (one host sync per statistic)."""
         for module_id, counters in self._counters.items():
             sums = self._stat_sums.get(module_id, {})
             counts = self._stat_counts.get(module_id, {})
@@ -145,6 +154,48 @@ class BackboneSACLearner(SACTorchLearner):
             )
         self._stat_sums.clear()
         self._stat_counts.clear()
+
+    def update(self, *args: Any, **kwargs: Any):
+        """``Learner.update``, with a direct path for DESIGN.md §7's ready batches.
+
+        For a numpy ``MultiAgentBatch`` split into minibatches in order (one epoch, no
+        shuffle), the batch is converted to tensors once and sliced into contiguous
+        minibatches, skipping RLlib's per-minibatch iterator, batch checks and metric
+        logging; the SAC step per minibatch is the same ``_update``. Anything else goes
+        through RLlib's ``update``. Statistics are flushed when the caller asks for
+        reduced results (``_no_metrics_reduce`` False) or calls ``flush_stats``.
+        """
+        training_data = kwargs.get("training_data")
+        batch = kwargs.get("batch", training_data.batch if training_data is not None else None)
+        minibatch_size = kwargs.get("minibatch_size")
+        direct = (
+            not args and isinstance(batch, MultiAgentBatch) and minibatch_size
+            and kwargs.get("num_epochs", 1) == 1
+            and not kwargs.get("shuffle_batch_per_epoch", False)
+            and (training_data is None or training_data.episodes is None)
+        )
+        if not direct:
+            result = super().update(*args, **kwargs)
+            if not kwargs.get("_no_metrics_reduce", False):
+                self.flush_stats()
+                return self.metrics.reduce()
+            return result
+        self._check_is_built()
+        timesteps = kwargs.get("timesteps") or {}
+        self.before_gradient_based_update(timesteps=timesteps)
+        self._weights_seq_no += 1
+        for module_id, columns in batch.policy_batches.items():
+            tensors = {key: torch.from_numpy(np.asarray(columns[key])) for key in _SAC_COLUMNS}
+            n = len(tensors[Columns.REWARDS])
+            for start in range(0, n - minibatch_size + 1, minibatch_size):
+                self._sac_step(module_id, {k: v[start:start + minibatch_size]
+                                           for k, v in tensors.items()})
+        self._log_steps_trained_metrics(batch)
+        self.after_gradient_based_update(timesteps=timesteps)
+        if kwargs.get("_no_metrics_reduce", False):
+            return None
+        self.flush_stats()
+        return self.metrics.reduce()
 
     def get_state(self, *args, **kwargs) -> dict:
         state = super().get_state(*args, **kwargs)

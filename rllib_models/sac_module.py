@@ -94,6 +94,7 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
                     feature_dim=feature_dim, gamma=float(cfg.get("gamma", 0.99)),
                     settings=dict(cfg.get("auxiliary_settings") or {}),
                 )
+                self.auxiliary.attach(self)
 
     # ---- representation --------------------------------------------------------------
 
@@ -138,8 +139,10 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
         """What the critic loss trains: the representation and the Q heads."""
         params = [p for name in self.representation_names
                   for p in getattr(self, name).parameters()]
-        # An auxiliary loss is added to the critic loss: its networks train with it.
-        params += list(self.auxiliary.parameters()) if hasattr(self, "auxiliary") else []
+        # An auxiliary loss is added to the critic loss: its networks train with it, except
+        # its frozen EMA targets (SPR), which only ``after_update`` moves.
+        if hasattr(self, "auxiliary"):
+            params += [p for p in self.auxiliary.parameters() if p.requires_grad]
         return params + self.q_head_parameters()
 
     def actor_parameters(self) -> list[nn.Parameter]:

@@ -145,3 +145,80 @@ def test_non_finite_reward_skips_the_update_and_keeps_weights_finite(ray_local):
         del results
     finally:
         algo.stop()
+
+
+def test_fast_batch_path_computes_the_same_update_as_the_straightforward_paths(ray_local):
+    """DESIGN.md §7's direct batch path (BackboneSACLearner.update) against (a) RLlib's own
+    Learner.update minibatch iterator and (b) plain calls of sac_update on a copy of the
+    module: the same parameters after three minibatch updates, from the same state and RNG."""
+    import copy
+
+    from ray.rllib.core.learner.learner import Learner
+    from ray.rllib.core.learner.training_data import TrainingData
+
+    from rllib_models.sac_update import (
+        SACCounters,
+        SACHyperparameters,
+        SACOptimizers,
+        make_adam,
+        sac_update,
+    )
+
+    algo = build_algo(policy_frequency=2, target_network_frequency=2)
+    try:
+        learner, module = learner_of(algo), module_of(algo)
+        batch = batch_of(algo, 48)
+        names = ("critic", "actor", "alpha")
+        module_state = copy.deepcopy(module.state_dict())
+        optimizer_states = {n: copy.deepcopy(learner.get_optimizer(DEFAULT_MODULE_ID, n).state_dict())
+                            for n in names}
+
+        def reset_learner():
+            module.load_state_dict(module_state)
+            for n in names:
+                learner.get_optimizer(DEFAULT_MODULE_ID, n).load_state_dict(optimizer_states[n])
+            learner._counters.clear()
+
+        # (fast) the direct batch path.
+        torch.manual_seed(123)
+        algo.learner_group.update(batch=batch, minibatch_size=16, num_epochs=1,
+                                  shuffle_batch_per_epoch=False)
+        fast = copy.deepcopy(module.state_dict())
+        assert learner._counters[DEFAULT_MODULE_ID].critic_updates == 3
+
+        # (a) RLlib's own minibatch iterator (Learner.update, bypassing our override).
+        reset_learner()
+        torch.manual_seed(123)
+        Learner.update(learner, training_data=TrainingData(batch=batch), minibatch_size=16,
+                       num_epochs=1, shuffle_batch_per_epoch=False)
+        iterator = copy.deepcopy(module.state_dict())
+
+        # (b) the pure update function on a copy of the initial module and optimizers.
+        reset_learner()
+        reference = copy.deepcopy(module)
+        lr = {"critic": 1e-3, "actor": 3e-4, "alpha": 1e-3}  # the default protocol's
+        optimizers = SACOptimizers(
+            critic=make_adam(reference.critic_parameters(), lr["critic"]),
+            actor=make_adam(reference.actor_parameters(), lr["actor"]),
+            alpha=make_adam([reference.log_alpha], lr["alpha"]))
+        for n in names:
+            getattr(optimizers, n).load_state_dict(optimizer_states[n])
+        hp = SACHyperparameters(gamma=0.99, tau=0.1, policy_frequency=2,
+                                target_network_frequency=2, target_entropy=-1.0,
+                                autotune_alpha=True)
+        columns = {k: torch.from_numpy(np.asarray(v))
+                   for k, v in batch.policy_batches[DEFAULT_MODULE_ID].items()}
+        counters = SACCounters()
+        torch.manual_seed(123)
+        for start in range(0, 48, 16):
+            mb = {k: v[start:start + 16] for k, v in columns.items()}
+            sac_update(reference, optimizers, hp, counters, mb[Columns.OBS], mb[Columns.ACTIONS],
+                       mb[Columns.REWARDS], mb[Columns.NEXT_OBS], mb[Columns.TERMINATEDS])
+        plain = reference.state_dict()
+
+        assert any(not torch.equal(fast[k], module_state[k]) for k in fast)  # it trained
+        for key, value in fast.items():
+            torch.testing.assert_close(value, iterator[key], rtol=1e-6, atol=1e-7, msg=key)
+            torch.testing.assert_close(value, plain[key], rtol=1e-6, atol=1e-7, msg=key)
+    finally:
+        algo.stop()
