@@ -94,9 +94,9 @@ def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
 def _frozen_copy(net: nn.Module) -> nn.Module:
     """A copy of ``net`` that no gradient reaches (``requires_grad=False``, so it is also
     left out of the critic optimizer): an EMA target, moved only by ``polyak_update``."""
-    copy = deepcopy(net)
-    copy.requires_grad_(False)
-    return copy
+    frozen = deepcopy(net)
+    frozen.requires_grad_(False)
+    return frozen
 
 
 class ReconstructionLoss(AuxiliaryLoss):
@@ -166,6 +166,7 @@ class SPRLoss(AuxiliaryLoss):
     """
 
     name = "sac_spr"
+    target_encoder: nn.Module  # made by attach(module)
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
@@ -218,7 +219,7 @@ class DBCLoss(AuxiliaryLoss):
     """``sac_dbc``: deep bisimulation for control (Zhang et al. 2021) on state inputs.
 
     transition P: [z, a] [B, d+A] -> N(mu, diag(sigma^2)) over z' [B, d] each
-    reward R:     z'_hat ~ P(.|z, a) (reparameterised) [B, d] -> r_hat [B]
+    reward R:     z'_hat ~ P(.|z, a) (reparameterised, as the authors' code) [B, d] -> r_hat [B]
     j = a random permutation of the batch;
     bisim      = mean_i (||z_i - z_j||_1 - (|r_i - r_j| + gamma W2(P_i, P_j)))^2,
                  P_i, P_j detached (the target moves no network)

@@ -38,6 +38,10 @@ from ray.rllib.utils.metrics import (
 
 from ray.rllib.connectors.common.batch_individual_items import BatchIndividualItems
 
+from rllib_models.env_runner_connectors import (
+    LatestObservationsToTensor,
+    SquashedGaussianToEnvActions,
+)
 from rllib_models.lle_connector import (
     LLE_NEIGHBOUR_MASK,
     LLE_NEIGHBOUR_OBS,
@@ -92,6 +96,10 @@ class BackboneSACConfig(SACConfig):
         }
         # RLlib's default target update (per update() call) is replaced by ours.
         self.target_network_update_freq = 0
+        # The env runners use the lean connectors of rllib_models.env_runner_connectors
+        # instead of RLlib's general default pipelines (see build_*_connector below).
+        self.add_default_connectors_to_env_to_module_pipeline = False
+        self.add_default_connectors_to_module_to_env_pipeline = False
 
     def training(
         self,
@@ -126,6 +134,16 @@ class BackboneSACConfig(SACConfig):
 
     def get_default_rl_module_spec(self) -> RLModuleSpec:
         return RLModuleSpec(module_class=SACLLERLModule if self.lle else SACBackboneRLModule)
+
+    def build_env_to_module_connector(self, env=None, spaces=None, device=None):
+        pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
+        pipeline.append(LatestObservationsToTensor())
+        return pipeline
+
+    def build_module_to_env_connector(self, env=None, spaces=None):
+        pipeline = super().build_module_to_env_connector(env=env, spaces=spaces)
+        pipeline.append(SquashedGaussianToEnvActions())
+        return pipeline
 
     def build_learner_connector(self, input_observation_space, input_action_space, device=None):
         pipeline = super().build_learner_connector(
