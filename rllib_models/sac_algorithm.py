@@ -6,12 +6,16 @@ and hands them to the learner as one ready batch
 (``learner_group.update(batch=..., minibatch_size=...)``): no ``EpisodeReplayBuffer`` and
 no per-transition episode objects on the hot path.
 
-One training step is one protocol cycle:
+The protocol:
 
 * warm-up (once): ``learning_starts`` env steps with uniform-random actions, no updates;
-* then: ``train_every`` env steps with the current policy, followed by
-  ``gradient_steps`` SAC updates of ``batch_size`` each, then a weight sync to the env
-  runners. The default protocol is 1 step / 1 update; the robosuite protocol 2,500 / 1,000.
+* then cycles: ``train_every`` env steps with the current policy, followed by
+  ``gradient_steps`` SAC updates of ``batch_size`` each, the LLE updates that fell due, and
+  a weight sync to remote env runners (a local one shares the learner's weights). The
+  default protocol is 1 step / 1 update; the robosuite protocol 2,500 / 1,000.
+
+One ``training_step`` call runs ``cycles_per_training_step`` cycles and reduces the metrics
+once (the builder sets one iteration's worth).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
+from ray.rllib.connectors.common.batch_individual_items import BatchIndividualItems
 from ray.rllib.utils.metrics import (
     ENV_RUNNER_RESULTS,
     ENV_RUNNER_SAMPLING_TIMER,
@@ -35,8 +40,6 @@ from ray.rllib.utils.metrics import (
     NUM_ENV_STEPS_SAMPLED_LIFETIME,
     TIMERS,
 )
-
-from ray.rllib.connectors.common.batch_individual_items import BatchIndividualItems
 
 from rllib_models.env_runner_connectors import (
     LatestObservationsToTensor,
@@ -67,7 +70,10 @@ class BackboneSACConfig(SACConfig):
         target_network_frequency: Polyak period in critic updates.
         buffer_capacity: transitions kept in the ring buffer.
         autotune_alpha: learn alpha (else keep ``initial_alpha``).
-    ``num_steps_sampled_before_learning_starts`` is the random warm-up length.
+        lle: SAC-LLE's settings (switches to the SAC-LLE module and learner).
+        auxiliary_weight: weight of a baseline's auxiliary loss in the critic loss.
+    ``num_steps_sampled_before_learning_starts`` is the random warm-up length;
+    ``torch_threads`` and ``cycles_per_training_step`` are plain attributes.
     """
 
     def __init__(self, algo_class: type | None = None):

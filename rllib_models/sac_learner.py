@@ -185,7 +185,8 @@ class BackboneSACLearner(SACTorchLearner):
         self.before_gradient_based_update(timesteps=timesteps)
         self._weights_seq_no += 1
         for module_id, columns in batch.policy_batches.items():
-            tensors = {key: torch.from_numpy(np.asarray(columns[key])) for key in _SAC_COLUMNS}
+            tensors = {key: torch.from_numpy(np.asarray(columns[key])).to(self._device)
+                       for key in _SAC_COLUMNS}
             n = len(tensors[Columns.REWARDS])
             for start in range(0, n - minibatch_size + 1, minibatch_size):
                 self._sac_step(module_id, {k: v[start:start + minibatch_size]

@@ -89,10 +89,15 @@ class SACLLELearner(BackboneSACLearner):
                 rl_module=self.module, batch={module_id: dict(batch)}, episodes=[],
                 shared_data=shared,
             )[module_id]
-        x = torch.as_tensor(np.asarray(columns[Columns.OBS]), dtype=torch.float32)
-        x_n = torch.as_tensor(np.asarray(columns[LLE_NEIGHBOUR_OBS]), dtype=torch.float32)
-        mask = torch.as_tensor(np.asarray(columns[LLE_NEIGHBOUR_MASK]), dtype=torch.bool)
-        weights = torch.as_tensor(np.asarray(columns[LLE_WEIGHTS]), dtype=torch.float32)
+        def tensor(column: str, dtype: torch.dtype) -> torch.Tensor:
+            value = columns[column]
+            value = value.cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+            return torch.as_tensor(value, dtype=dtype, device=self._device)
+
+        x = tensor(Columns.OBS, torch.float32)
+        x_n = tensor(LLE_NEIGHBOUR_OBS, torch.float32)
+        mask = tensor(LLE_NEIGHBOUR_MASK, torch.bool)
+        weights = tensor(LLE_WEIGHTS, torch.float32)
         z_result = lle_embedding_update(
             module, self.get_optimizer(module_id, "lle"), x, x_n, mask, weights,
             lambda_rec=config.lle["lambda_rec"], eps=config.lle["eps_z"],
