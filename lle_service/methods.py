@@ -40,6 +40,17 @@ METHODS: dict[str, Method] = {
                           fusion="scalar_gate"),
     "no_regularizer": Method("Regularizer ablation: SAC-LLE with lambda_rec = 0 (no eq. 3).",
                              fusion="self_attention", lambda_rec=0.0),
+    # Auxiliary-loss baselines (paper §4.1, DESIGN.md §4): SAC plus one loss on z = e_r(x).
+    "sac_recon": Method("Baseline: SAC + reconstruction of x from z (decoder, MSE).",
+                        auxiliary="sac_recon"),
+    "sac_next": Method("Baseline: SAC + next-observation prediction from [z, a] (MSE).",
+                       auxiliary="sac_next"),
+    "sac_reward": Method("Baseline: SAC + reward prediction from [z, a] (MSE).",
+                         auxiliary="sac_reward"),
+    "sac_spr": Method("Baseline: SAC + SPR (1-step latent prediction against an EMA target "
+                      "encoder, negative cosine similarity).", auxiliary="sac_spr"),
+    "sac_dbc": Method("Baseline: SAC + DBC (bisimulation metric on z with Gaussian latent "
+                      "transition and reward models).", auxiliary="sac_dbc"),
 }
 
 
