@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml requirements.lock
 setup: $(STAMP)
 
 quickstart: setup
-	$(BIN)/lle-service train tune_configs/quickstart.yaml
+	$(BIN)/lle-service sweep tune_configs/quickstart_sweep.yaml
 
 test: setup
 	$(BIN)/python -m pytest

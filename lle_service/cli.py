@@ -4,6 +4,9 @@
     lle-service validate CONFIG...
     lle-service attention CHECKPOINT [--env NAME] [--episodes N] [--out DIR]
     lle-service envs [--json]
+    lle-service report --experiment NAME | --sweep-id ID [--out DIR] [--no-checkpoints] ...
+    lle-service sweep SWEEP [--resume] [--tracking-uri URI] [--address ADDR] [--storage PATH]
+    lle-service submit SWEEP --address http://HEAD:8265 ...   |   status JOB   |   logs JOB
 
 Configs are validated completely (every error, with file, line and field) before Ray or
 MLflow start.
@@ -165,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: Modules that add their own subcommands: each has ``add_commands(subparsers)``, which
 #: registers parsers whose ``func(args) -> int`` runs the command (imports stay lazy).
-COMMAND_MODULES: list[str] = []
+COMMAND_MODULES: list[str] = ["lle_service.report", "lle_service.sweep", "lle_service.jobs"]
 
 
 def main(argv: list[str] | None = None) -> int:

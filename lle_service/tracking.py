@@ -118,18 +118,30 @@ class RunTracker:
         self.client.log_text(self.run_id, resolved_yaml, "config/resolved.yaml")
 
     def _experiment_id(self, name: str) -> str:
-        existing = self.client.get_experiment_by_name(name)
-        if existing is not None:
-            return existing.experiment_id
-        artifact_location = None
-        if self.uri.startswith("sqlite:"):
-            # A local store keeps artifacts next to the database, not in ./mlruns.
-            artifact_location = (Path.cwd() / DEFAULT_ARTIFACT_DIR).resolve().as_uri()
-        try:
-            return self.client.create_experiment(name, artifact_location=artifact_location)
-        except mlflow.exceptions.MlflowException:
-            # Created concurrently by another run of the same sweep.
-            return self.client.get_experiment_by_name(name).experiment_id
+        return ensure_experiment(self.client, name)
+
+    @classmethod
+    def attach(cls, *, uri: str, run_id: str) -> "RunTracker":
+        """Re-open an existing run (a restored sweep trial continues its own run): marks
+        it RUNNING again and logs into it; nothing is created."""
+        self = cls.__new__(cls)
+        self.uri = uri
+        self.client = MlflowClient(tracking_uri=uri)
+        run = self.client.get_run(run_id)
+        self.run_id = run.info.run_id
+        self.experiment_id = run.info.experiment_id
+        if run.info.status != "RUNNING":
+            self.client.update_run(run_id, status="RUNNING")
+        return self
+
+    def max_logged_step(self, key: str = "env_steps") -> int:
+        """The highest step of metric ``key`` in this run (-1 if none is logged)."""
+        history = self.client.get_metric_history(self.run_id, key)
+        return max((m.step for m in history), default=-1)
+
+    def set_status(self, status: str) -> None:
+        """End the run with ``status`` (FINISHED, FAILED, KILLED)."""
+        self.client.set_terminated(self.run_id, status=status)
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
         rows = [
@@ -161,6 +173,22 @@ class RunTracker:
             status = "FAILED"
             self.client.set_tag(self.run_id, "error", f"{exc_type.__name__}: {exc}"[:5000])
         self.client.set_terminated(self.run_id, status=status)
+
+
+def ensure_experiment(client: MlflowClient, name: str) -> str:
+    """The id of MLflow experiment ``name``, created if missing. With a local SQLite store
+    its artifacts go to ./mlartifacts of the working directory (not ./mlruns)."""
+    existing = client.get_experiment_by_name(name)
+    if existing is not None:
+        return existing.experiment_id
+    artifact_location = None
+    if client.tracking_uri.startswith("sqlite:"):
+        artifact_location = (Path.cwd() / DEFAULT_ARTIFACT_DIR).resolve().as_uri()
+    try:
+        return client.create_experiment(name, artifact_location=artifact_location)
+    except mlflow.exceptions.MlflowException:
+        # Created concurrently by another run of the same sweep.
+        return client.get_experiment_by_name(name).experiment_id
 
 
 def log_artifacts_to_run(

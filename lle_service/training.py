@@ -1,6 +1,8 @@
 """One training run end to end: Ray, the RLlib algorithm, evaluation, MLflow, checkpoint.
 
-``train(experiment)`` is what ``lle-service train`` runs (and, later, each Tune trial).
+``train(experiment)`` is what ``lle-service train`` runs; its iteration loop
+(``TrainingLoop``) also runs inside each Tune trial of ``lle-service sweep``
+(``lle_service.sweep``), which adds checkpoints, restores and Tune reports around it.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -124,6 +126,157 @@ def init_ray(address: str | None = None) -> None:
         ray.init(include_dashboard=False, logging_level=logging.ERROR)
 
 
+@dataclass
+class LoopState:
+    """Where a training run stands between iterations: what a Tune checkpoint stores next
+    to RLlib's files so a restored trial continues its schedule (evaluation, time budget,
+    MLflow steps) where it left off."""
+
+    steps: int = 0
+    updates: int = 0
+    iterations: int = 0
+    last_eval_at: int = 0
+    wall_s: float = 0.0  # training wall time of earlier attempts (restores add up)
+    eval_metrics: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"steps": self.steps, "updates": self.updates, "iterations": self.iterations,
+                "last_eval_at": self.last_eval_at, "wall_s": self.wall_s,
+                "eval_metrics": dict(self.eval_metrics)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "LoopState":
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+
+
+class TrainingLoop:
+    """The iteration loop of one training run, shared by ``lle-service train`` (``train``)
+    and the Tune trials of ``lle-service sweep`` (``lle_service.sweep``).
+
+    ``iterations()`` calls ``algo.train()`` until ``stop.env_steps`` (or the time budget),
+    evaluates on schedule, logs one metrics row per iteration to ``tracker`` (rows at env
+    steps <= ``log_after_step`` are not logged again: a restored run re-trains through
+    steps its MLflow run already holds) and yields each row; ``done`` tells whether the
+    yielded row was the last one.
+    """
+
+    def __init__(
+        self,
+        experiment: Experiment,
+        algo: Any,
+        *,
+        tracker: RunTracker | None = None,
+        say: Callable[[str], None] = lambda _line: None,
+        state: LoopState | None = None,
+        log_after_step: int = -1,
+        started_at: float | None = None,
+    ):
+        self.experiment = experiment
+        self.algo = algo
+        self.tracker = tracker
+        self.say = say
+        self.state = state or LoopState()
+        self.log_after_step = log_after_step
+        # perf_counter() the wall time of this attempt counts from (default: the first
+        # iteration; `train` passes the time before the algorithm was built).
+        self.started_at = started_at
+        self.history: list[dict[str, float]] = []
+        self.done = False
+
+    def _evaluate(self) -> dict[str, float]:
+        exp = self.experiment
+        return evaluate(self.algo.get_module(), exp, exp.eval.episodes, exp.seed + 10**6)
+
+    def iterations(self) -> Iterator[dict[str, float]]:
+        from ray.rllib.utils.metrics import (
+            ENV_RUNNER_RESULTS,
+            LEARNER_RESULTS,
+            NUM_ENV_STEPS_SAMPLED_LIFETIME,
+        )
+        from rllib_models.sac_algorithm import NUM_UPDATES_LIFETIME
+
+        exp, st = self.experiment, self.state
+        total = exp.stop.env_steps
+        eval_every = exp.eval.interval_env_steps
+        budget = exp.stop.time_budget_s
+        t_start = self.started_at if self.started_at is not None else time.perf_counter()
+        prev_t, prev_steps, prev_updates = time.perf_counter(), st.steps, st.updates
+
+        def wall(now: float) -> float:
+            return st.wall_s + now - t_start
+
+        if st.steps >= total:  # restored from the checkpoint after the last iteration
+            self.done = True
+            return
+        while True:
+            result = self.algo.train()
+            now = time.perf_counter()
+            env_results = result.get(ENV_RUNNER_RESULTS, {})
+            st.steps = int(env_results.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, st.steps))
+            st.updates = int(result.get(NUM_UPDATES_LIFETIME, st.updates))
+            st.iterations += 1
+            dt = max(now - prev_t, 1e-9)
+            sps = (st.steps - prev_steps) / dt
+            ups = (st.updates - prev_updates) / dt
+            prev_t, prev_steps, prev_updates = now, st.steps, st.updates
+            row: dict[str, float] = {
+                "env_steps": st.steps, "updates": st.updates,
+                "perf/env_steps_per_s": sps, "perf/updates_per_s": ups,
+                "perf/wall_s": wall(now),
+            }
+            for key, name in _ENV_RUNNER_METRICS.items():
+                if key in env_results:
+                    row[name] = float(env_results[key])
+            learner = result.get(LEARNER_RESULTS, {}).get("default_policy", {})
+            for key in _LEARNER_METRICS:
+                if key in learner:
+                    row[f"learner/{key}"] = float(learner[key])
+            for key, value in learner.items():  # auxiliary losses, logged as aux/<name>
+                if key.startswith("aux/"):
+                    row[key] = float(value)
+            for key, value in result.get("lle", {}).items():
+                row[f"lle/{key}"] = float(value)
+            if eval_every and st.steps - st.last_eval_at >= eval_every and st.steps < total:
+                st.last_eval_at = st.steps
+                st.eval_metrics = self._evaluate()
+                row.update(st.eval_metrics)
+            out_of_time = budget is not None and wall(now) >= budget
+            self.done = st.steps >= total or out_of_time
+            if self.done and exp.eval.at_end:
+                st.eval_metrics = self._evaluate()
+                row.update(st.eval_metrics)
+            st.wall_s, t_start = wall(time.perf_counter()), time.perf_counter()
+            self.history.append(row)
+            if self.tracker and st.steps > self.log_after_step:
+                self.tracker.log_metrics(row, step=st.steps)
+            mean_sps = st.steps / max(st.wall_s, 1e-9)
+            self.say(_progress_line(st.steps, total, row.get("train/episode_return_mean"),
+                                    st.eval_metrics.get("eval/episode_return_mean"),
+                                    sps, ups, (total - st.steps) / max(mean_sps, 1e-9)))
+            if out_of_time:
+                self.say(f"time budget of {budget:.0f}s reached")
+            yield row
+            if self.done:
+                return
+
+
+def run_tags(experiment: Experiment, uri: str) -> dict[str, str]:
+    """The tags every training run gets (the report tool filters on env, method, seed)."""
+    return {
+        "env": experiment.env.name,
+        "method": experiment.method,
+        "seed": str(experiment.seed),
+        "protocol": experiment.protocol.preset,
+        "tracking_uri": redact_uri(uri),
+        **experiment.tracking.tags,
+    }
+
+
+def run_params(experiment: Experiment) -> dict[str, Any]:
+    """The params of a training run: the resolved config (without the tracking URI)."""
+    return experiment.model_dump(mode="json", exclude={"tracking": {"uri"}})
+
+
 def train(
     experiment: Experiment,
     *,
@@ -133,12 +286,6 @@ def train(
 ) -> TrainResult:
     """Train one experiment to ``stop.env_steps``; logs to MLflow unless disabled."""
     from lle_service.builder import build_algorithm_config, seed_everything
-    from ray.rllib.utils.metrics import (
-        ENV_RUNNER_RESULTS,
-        LEARNER_RESULTS,
-        NUM_ENV_STEPS_SAMPLED_LIFETIME,
-    )
-    from rllib_models.sac_algorithm import NUM_UPDATES_LIFETIME
 
     say = progress or (lambda _line: None)
     torch.set_num_threads(experiment.sac.torch_threads)
@@ -153,82 +300,24 @@ def train(
             uri=uri,
             experiment=experiment.tracking.experiment,
             run_name=experiment.run_name,
-            params=experiment.model_dump(mode="json", exclude={"tracking": {"uri"}}),
-            tags={
-                "env": experiment.env.name,
-                "method": experiment.method,
-                "seed": str(experiment.seed),
-                "protocol": experiment.protocol.preset,
-                "tracking_uri": redact_uri(uri),
-                **experiment.tracking.tags,
-            },
+            params=run_params(experiment),
+            tags=run_tags(experiment, uri),
             resolved_yaml=experiment.resolved_yaml(),
         )
         say(f"MLflow run {tracker.run_id} in experiment "
             f"'{experiment.tracking.experiment}' at {redact_uri(uri)}")
 
-    total = experiment.stop.env_steps
-    eval_every = experiment.eval.interval_env_steps
-    history: list[dict[str, float]] = []
     t_start = time.perf_counter()
-    steps = updates = 0
-    last_eval_at = 0
-    eval_metrics: dict[str, float] = {}
+    loop: TrainingLoop | None = None
     checkpoint_path: str | None = None
 
     def run() -> None:
-        nonlocal steps, updates, last_eval_at, eval_metrics, checkpoint_path
+        nonlocal loop, checkpoint_path
         algo = config.build_algo()
         try:
-            prev_t, prev_steps, prev_updates = time.perf_counter(), 0, 0
-            while steps < total:
-                result = algo.train()
-                now = time.perf_counter()
-                env_results = result.get(ENV_RUNNER_RESULTS, {})
-                steps = int(env_results.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, steps))
-                updates = int(result.get(NUM_UPDATES_LIFETIME, updates))
-                dt = max(now - prev_t, 1e-9)
-                sps = (steps - prev_steps) / dt
-                ups = (updates - prev_updates) / dt
-                prev_t, prev_steps, prev_updates = now, steps, updates
-                row: dict[str, float] = {
-                    "env_steps": steps, "updates": updates,
-                    "perf/env_steps_per_s": sps, "perf/updates_per_s": ups,
-                    "perf/wall_s": now - t_start,
-                }
-                for key, name in _ENV_RUNNER_METRICS.items():
-                    if key in env_results:
-                        row[name] = float(env_results[key])
-                learner = result.get(LEARNER_RESULTS, {}).get("default_policy", {})
-                for key in _LEARNER_METRICS:
-                    if key in learner:
-                        row[f"learner/{key}"] = float(learner[key])
-                for key, value in learner.items():  # auxiliary losses, logged as aux/<name>
-                    if key.startswith("aux/"):
-                        row[key] = float(value)
-                for key, value in result.get("lle", {}).items():
-                    row[f"lle/{key}"] = float(value)
-                if eval_every and steps - last_eval_at >= eval_every and steps < total:
-                    last_eval_at = steps
-                    eval_metrics = evaluate(algo.get_module(), experiment,
-                                            experiment.eval.episodes, experiment.seed + 10**6)
-                    row.update(eval_metrics)
-                budget = experiment.stop.time_budget_s
-                out_of_time = budget is not None and now - t_start >= budget
-                if (steps >= total or out_of_time) and experiment.eval.at_end:
-                    eval_metrics = evaluate(algo.get_module(), experiment,
-                                            experiment.eval.episodes, experiment.seed + 10**6)
-                    row.update(eval_metrics)
-                history.append(row)
-                if tracker:
-                    tracker.log_metrics(row, step=steps)
-                mean_sps = steps / max(now - t_start, 1e-9)
-                say(_progress_line(steps, total, row.get("train/episode_return_mean"),
-                                   eval_metrics.get("eval/episode_return_mean"),
-                                   sps, ups, (total - steps) / max(mean_sps, 1e-9)))
-                if out_of_time:
-                    say(f"time budget of {budget:.0f}s reached")
-                    break
+            loop = TrainingLoop(experiment, algo, tracker=tracker, say=say, started_at=t_start)
+            for _row in loop.iterations():
+                pass
             checkpoint_path = _save_checkpoint(algo, experiment, tracker)
         finally:
             algo.stop()
@@ -236,19 +325,20 @@ def train(
     if tracker:
         with tracker:
             run()
-            tracker.set_tags({"final_env_steps": steps})
+            tracker.set_tags({"final_env_steps": loop.state.steps})
     else:
         run()
     wall = time.perf_counter() - t_start
+    state = loop.state
     return TrainResult(
         run_id=tracker.run_id if tracker else None,
-        env_steps=steps,
-        num_updates=updates,
+        env_steps=state.steps,
+        num_updates=state.updates,
         wall_s=wall,
-        env_steps_per_s=steps / max(wall, 1e-9),
-        final_eval_return=eval_metrics.get("eval/episode_return_mean"),
+        env_steps_per_s=state.steps / max(wall, 1e-9),
+        final_eval_return=state.eval_metrics.get("eval/episode_return_mean"),
         checkpoint=checkpoint_path,
-        history=history,
+        history=loop.history,
     )
 
 

@@ -73,3 +73,87 @@ def in_tmp_cwd(tmp_path, monkeypatch) -> Path:
     """Run in an empty working directory (checkpoints, default SQLite db land there)."""
     monkeypatch.chdir(tmp_path)
     return tmp_path
+
+
+# --------------------------------------------------------------------------------------
+# A real `ray start --head` cluster (issue 7: `lle-service submit`, `ray job submit`)
+# --------------------------------------------------------------------------------------
+
+
+def _wait_http(url: str, headers: dict[str, str], proc: subprocess.Popen, log: Path,
+               timeout_s: float = 180) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with urllib.request.urlopen(urllib.request.Request(url, headers=headers),
+                                        timeout=3) as resp:
+                if resp.status == 200:
+                    return
+        except OSError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"ray head did not come up:\n{log.read_text()[-5000:]}")
+        time.sleep(1)
+
+
+@pytest.fixture(scope="session")
+def ray_head_cluster(tmp_path_factory):
+    """`ray start --head --block` on 127.0.0.1 (free ports) with token authentication.
+
+    The token is made the way a user makes it: `ray get-auth-token --generate` on the head
+    writes ``~/.ray/auth_token`` of the head's HOME (a private one here, so the machine's
+    own token is neither used nor touched), and the head starts with ``RAY_AUTH_MODE=token``
+    (set explicitly: without a token file Ray 2.60's `ray start` would come up without auth).
+    Yields ``{"address": "http://127.0.0.1:<dashboard port>", "token": ..., "head_env": ...}``.
+    Teardown stops the head by its pid (SIGTERM to `ray start --block`, which stops what it
+    started), then kills what is left of its own process group; never `ray stop`, which
+    would stop every Ray on the machine.
+    """
+    import shutil
+    import signal
+    import tempfile
+
+    root = tmp_path_factory.mktemp("ray-head")
+    home = Path(tempfile.mkdtemp(prefix="rh-"))  # short paths: Ray's unix socket names
+    temp_dir = tempfile.mkdtemp(prefix="rt-", dir="/tmp")
+    bin_dir = Path(sys.executable).parent
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("RAY_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH",
+                        "RAY_API_SERVER_ADDRESS")}
+    env.update(HOME=str(home), RAY_AUTH_MODE="token", RAY_DISABLE_USAGE_STATS="1",
+               PATH=f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}")
+    ray = str(bin_dir / "ray")
+    token = subprocess.run([ray, "get-auth-token", "--generate"], env=env, capture_output=True,
+                           text=True, check=True, timeout=120).stdout.strip()
+    assert token and token == (home / ".ray" / "auth_token").read_text().strip()
+
+    ports = {name: _free_port() for name in
+             ("port", "dashboard-port", "dashboard-agent-listen-port",
+              "dashboard-agent-grpc-port", "ray-client-server-port", "metrics-export-port")}
+    args = [ray, "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
+            "--dashboard-host", "127.0.0.1", "--include-dashboard", "true", "--num-cpus", "2",
+            "--temp-dir", temp_dir, "--disable-usage-stats"]
+    for name, port in ports.items():
+        args += [f"--{name}", str(port)]
+    log_path = root / "head.log"
+    log = open(log_path, "w")
+    proc = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=home,
+                            start_new_session=True)
+    address = f"http://127.0.0.1:{ports['dashboard-port']}"
+    try:
+        _wait_http(f"{address}/api/jobs/", {"Authorization": f"Bearer {token}"}, proc, log_path)
+        yield {"address": address, "token": token, "head_env": env, "log": log_path}
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # the group this fixture started
+        except ProcessLookupError:
+            pass
+        proc.wait(timeout=30)
+        log.close()
+        shutil.rmtree(temp_dir, ignore_errors=True)
+        shutil.rmtree(home, ignore_errors=True)

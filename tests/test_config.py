@@ -92,8 +92,8 @@ def test_every_shipped_config_validates():
         ("env: NotAnEnv-v0\nmethod: sac\nstop: {env_steps: 6000}\n", "env.name",
          "known: "),
         ("env: Pendulum-v1\nmethod: sac_magic\nstop: {env_steps: 6000}\n", "method",
-         "allowed: concat, mlp_fusion, no_regularizer, sac, sac_lle, sac_lle_joint, "
-         "scalar_gate"),
+         "allowed: concat, mlp_fusion, no_regularizer, sac, sac_dbc, sac_lle, "
+         "sac_lle_joint, sac_next, sac_recon, sac_reward, sac_spr, scalar_gate"),
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: -5}\n", "stop.env_steps",
          "greater than 0"),
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: 6000}\n"

@@ -46,3 +46,20 @@ __all__ = [
     "make_env",
     "register_env_spec",
 ]
+
+#: Comma-separated modules imported here, in every process that imports the registry (the
+#: CLI, Tune trials, env runners), so they can add envs with `register_env_spec`: e.g. a
+#: site's own tasks, or the tests' fault-injection env. Processes inherit it from the
+#: environment (Ray workers from the process that started Ray, Ray jobs via runtime_env).
+ENV_PLUGINS_VAR = "LLE_SERVICE_ENV_PLUGINS"
+
+
+def _load_env_plugins() -> None:
+    import importlib
+    import os
+
+    for name in filter(None, (n.strip() for n in os.environ.get(ENV_PLUGINS_VAR, "").split(","))):
+        importlib.import_module(name)
+
+
+_load_env_plugins()

@@ -1,0 +1,37 @@
+# The lle-service image: the pinned stack (pyproject.toml + requirements.lock) and the project,
+# for every node of a Ray cluster (cluster launcher, KubeRay) and for `ray job submit`.
+# Build from the repository root:
+#   docker build -f deploy/Dockerfile -t lle-service:0.1.0-ray2.60.0 .
+# GPU nodes: --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu128 (a CUDA build of
+# the same torch version; the pins stay the same).
+FROM python:3.11-slim
+
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    RAY_DISABLE_USAGE_STATS=1
+
+# wget: KubeRay's health probes; rsync/openssh-client: the cluster launcher's file sync;
+# libgl1/libglib2.0-0: imported by robosuite/mujoco even without rendering.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends wget rsync openssh-client libgl1 libglib2.0-0 \
+ && rm -rf /var/lib/apt/lists/* \
+ && useradd --create-home --uid 1000 --shell /bin/bash ray
+
+WORKDIR /home/ray/lle-service
+COPY pyproject.toml requirements.lock README.md ./
+COPY lle_service ./lle_service
+COPY rllib_models ./rllib_models
+COPY tune_configs ./tune_configs
+
+# torch from the CPU (or the chosen CUDA) index at the locked version, then the project with
+# every dependency at its requirements.lock version (the `pip -c` install of `make setup`).
+RUN pip install "pip==26.3" \
+ && pip install --index-url "${TORCH_INDEX}" "torch==$(sed -n 's/^torch==//p' requirements.lock)" \
+ && pip install -c requirements.lock . \
+ && lle-service validate tune_configs/*.yaml
+
+USER ray
+ENV HOME=/home/ray
+WORKDIR /home/ray

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The same tracking server without containers, on a VM with PostgreSQL and an S3 bucket:
+#   pip install "mlflow==3.18.0" "psycopg2-binary==2.9.13" "boto3==1.44.23"
+#   export MLFLOW_BACKEND_URI=postgresql://mlflow:PASSWORD@DBHOST:5432/mlflow
+#   export MLFLOW_ARTIFACTS=s3://BUCKET/mlflow-artifacts   # AWS credentials as usual
+#   export MLFLOW_ALLOWED_HOSTS=mlflow.internal:5000
+#   deploy/mlflow/mlflow-server.sh
+set -euo pipefail
+exec mlflow server \
+  --host "${MLFLOW_HOST:-0.0.0.0}" --port "${MLFLOW_PORT:-5000}" \
+  --backend-store-uri "${MLFLOW_BACKEND_URI:?postgresql://... of the SQL backend store}" \
+  --artifacts-destination "${MLFLOW_ARTIFACTS:?s3://... of the artifact store}" \
+  --serve-artifacts --workers "${MLFLOW_WORKERS:-4}" \
+  --allowed-hosts "${MLFLOW_ALLOWED_HOSTS:-localhost:5000,127.0.0.1:5000}"
