@@ -14,32 +14,13 @@ per method, the LLE update's share of the wall time, and one line per method:
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-THROUGHPUT = REPO / "benchmarks" / "throughput.py"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-
-def measure(case: str, method: str, token_size: int, steps: int | None) -> dict:
-    cmd = [sys.executable, str(THROUGHPUT), "--worker", "rllib", "--case", case,
-           "--method", method, "--token-size", str(token_size)]
-    if steps:
-        cmd += ["--steps", str(steps)]
-    env = {**os.environ, "RAY_DISABLE_USAGE_STATS": "1", "PYTHONPATH": str(REPO)}
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)
-    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-    if proc.returncode != 0 or not lines:
-        sys.exit(f"{method} worker failed:\n{proc.stderr[-4000:]}")
-    r = json.loads(lines[-1][len("RESULT "):])
-    r["env_steps_per_s"] = r["env_steps"] / r["seconds"]
-    r["updates_per_s"] = r["updates"] / r["seconds"]
-    r["lle_share"] = r.get("lle_seconds", 0.0) / r["seconds"]
-    return r
+from benchmarks.throughput import CASES, measure  # noqa: E402
 
 
 def main() -> None:
@@ -59,7 +40,8 @@ def main() -> None:
     for rep in range(args.repeats):
         order = args.methods[rep % len(args.methods):] + args.methods[: rep % len(args.methods)]
         for method in order:
-            r = measure(args.case, method, args.token_size, args.steps)
+            r = measure("rllib", args.case, method, args.token_size,
+                        args.steps or CASES[args.case]["steps"])
             results[method].append(r)
             print(f"  repeat {rep} {method:14s} env_steps/s {r['env_steps_per_s']:7.1f}  "
                   f"updates/s {r['updates_per_s']:7.1f}  LLE share {100 * r['lle_share']:4.1f}%",

@@ -109,17 +109,19 @@ def worker(args: argparse.Namespace) -> None:
     print("RESULT " + json.dumps(out, default=float), flush=True)
 
 
-def measure(path: str, args: argparse.Namespace, steps: int) -> dict:
-    cmd = [sys.executable, __file__, "--worker", path, "--case", args.case, "--method",
-           args.method, "--token-size", str(args.token_size), "--steps", str(steps)]
+def measure(path: str, case: str, method: str, token_size: int, steps: int) -> dict:
+    """Run one worker (``reference`` or ``rllib``) in a fresh process; its figures."""
+    cmd = [sys.executable, __file__, "--worker", path, "--case", case, "--method", method,
+           "--token-size", str(token_size), "--steps", str(steps)]
     env = {**os.environ, "RAY_DISABLE_USAGE_STATS": "1", "PYTHONPATH": str(REPO)}
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)
     lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
     if proc.returncode != 0 or not lines:
-        sys.exit(f"{path} worker failed:\n{proc.stderr[-4000:]}")
+        sys.exit(f"{path} worker ({method}) failed:\n{proc.stderr[-4000:]}")
     result = json.loads(lines[-1][len("RESULT "):])
     result["env_steps_per_s"] = result["env_steps"] / result["seconds"]
     result["updates_per_s"] = result["updates"] / result["seconds"]
+    result["lle_share"] = result.get("lle_seconds", 0.0) / result["seconds"]
     return result
 
 
@@ -146,7 +148,7 @@ def main() -> None:
     for rep in range(args.repeats):
         order = ("reference", "rllib") if rep % 2 == 0 else ("rllib", "reference")
         for path in order:
-            r = measure(path, args, steps)
+            r = measure(path, args.case, args.method, args.token_size, steps)
             results[path].append(r)
             print(f"  repeat {rep} {path:9s} env_steps/s {r['env_steps_per_s']:7.1f}  "
                   f"updates/s {r['updates_per_s']:7.1f}  peak RSS {r['peak_rss_mib']:7.0f} MiB",
