@@ -25,6 +25,7 @@ class Rollout:
     observations: list[np.ndarray]  # one [T_e, D] array per episode
     attention: list[np.ndarray] | None  # one [T_e, T, T] array per episode
     returns: list[float]
+    successes: list[float | None]  # the last step's is_success (None: the env has none)
 
 
 def rollout(
@@ -36,11 +37,11 @@ def rollout(
                    experiment.env.options if env_name in (None, experiment.env.name) else {},
                    horizon=experiment.protocol.horizon)
     low, high = env.action_space.low, env.action_space.high
-    all_obs, all_attn, returns = [], [] if record_attention else None, []
+    all_obs, all_attn, returns, successes = [], [] if record_attention else None, [], []
     try:
         for episode in range(episodes):
             obs, _ = env.reset(seed=seed + episode)
-            done, ret, ep_obs, ep_attn = False, 0.0, [], []
+            done, ret, ep_obs, ep_attn, success = False, 0.0, [], [], None
             while not done:
                 x = torch.as_tensor(obs[None], dtype=torch.float32)
                 with torch.no_grad():
@@ -49,16 +50,20 @@ def rollout(
                         ep_attn.append(module.attention_maps(x)[0].numpy())
                 ep_obs.append(obs)
                 action = low + (np.tanh(mean[0].numpy()) + 1.0) * 0.5 * (high - low)
-                obs, reward, terminated, truncated, _ = env.step(action.astype(np.float32))
+                obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
                 ret += float(reward)
                 done = terminated or truncated
+                if "is_success" in info:
+                    success = float(bool(info["is_success"]))
             all_obs.append(np.asarray(ep_obs, np.float32))
             if record_attention:
                 all_attn.append(np.asarray(ep_attn, np.float32))
             returns.append(ret)
+            successes.append(success)
     finally:
         env.close()
-    return Rollout(observations=all_obs, attention=all_attn, returns=returns)
+    return Rollout(observations=all_obs, attention=all_attn, returns=returns,
+                   successes=successes)
 
 
 def stage_means(per_episode: list[np.ndarray]) -> dict[str, np.ndarray]:

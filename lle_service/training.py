@@ -17,9 +17,9 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
+from lle_service.analysis import rollout
 from lle_service.checkpoints import write_checkpoint_metadata
 from lle_service.config import Experiment
-from lle_service.envs import make_env
 from lle_service.tracking import RunTracker, redact_uri, resolve_tracking_uri
 
 logger = logging.getLogger(__name__)
@@ -55,37 +55,12 @@ def evaluate(
 ) -> dict[str, float]:
     """Roll out the deterministic policy tanh(mean) on a fresh env; mean return, length
     and (where the env reports it) success rate over ``episodes`` episodes."""
-    from ray.rllib.core.columns import Columns
-
-    env = make_env(
-        experiment.env.name, experiment.env.options, horizon=experiment.protocol.horizon
-    )
-    low, high = env.action_space.low, env.action_space.high
-    returns, lengths, successes = [], [], []
-    try:
-        for episode in range(episodes):
-            obs, _ = env.reset(seed=seed + episode)
-            done, ret, length, success = False, 0.0, 0, None
-            while not done:
-                with torch.no_grad():
-                    out = module.forward_inference({Columns.OBS: torch.as_tensor(obs[None])})
-                mean = out[Columns.ACTION_DIST_INPUTS][0, : low.shape[0]].numpy()
-                action = low + (np.tanh(mean) + 1.0) * 0.5 * (high - low)
-                obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
-                ret += float(reward)
-                length += 1
-                done = terminated or truncated
-                if "is_success" in info:
-                    success = float(bool(info["is_success"]))
-            returns.append(ret)
-            lengths.append(length)
-            if success is not None:
-                successes.append(success)
-    finally:
-        env.close()
-    result = {"eval/episode_return_mean": float(np.mean(returns)),
-              "eval/episode_return_std": float(np.std(returns)),
+    record = rollout(module, experiment, episodes, seed=seed)
+    lengths = [len(obs) for obs in record.observations]
+    result = {"eval/episode_return_mean": float(np.mean(record.returns)),
+              "eval/episode_return_std": float(np.std(record.returns)),
               "eval/episode_len_mean": float(np.mean(lengths))}
+    successes = [s for s in record.successes if s is not None]
     if successes:
         result["eval/success_rate"] = float(np.mean(successes))
     return result
