@@ -19,13 +19,13 @@ import torch
 
 from lle_service.builder import lle_settings_for, model_config_for
 from lle_service.config import Experiment
+from lle_service.config.methods import METHODS
 from lle_service.envs import make_env
-from lle_service.methods import METHODS
 from rllib_models.lle_connector import AddLLENeighbourColumns
 from rllib_models.lle_update import lle_embedding_update, lle_reconstruction_step
 from rllib_models.replay_buffer import TransitionRingBuffer
-from rllib_models.sac_losses import squashed_gaussian_sample
 from rllib_models.sac_lle_module import SACLLERLModule
+from rllib_models.sac_losses import squashed_gaussian_sample
 from rllib_models.sac_module import SACBackboneRLModule
 from rllib_models.sac_update import (
     SACCounters,

@@ -9,7 +9,7 @@ batch and seed, and only the phase after the random warm-up is timed. The last l
     ratio rllib/reference env_steps_per_s: 0.83
 
 sac_lle uses the CPU preset (attention tokens of 8 features; the paper's scalar tokens are a
-GPU setting, DESIGN.md §4); pass --token-size 1 for the paper preset.
+GPU setting, docs/design.md §4); pass --token-size 1 for the paper preset.
 """
 
 from __future__ import annotations

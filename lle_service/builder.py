@@ -11,12 +11,11 @@ from typing import Any
 
 import numpy as np
 import torch
-
 from ray.tune.registry import register_env
 
 from lle_service.config import Experiment
+from lle_service.config.methods import METHODS
 from lle_service.envs import make_env
-from lle_service.methods import METHODS
 from rllib_models.sac_algorithm import BackboneSACConfig
 
 #: The name under which our env creator is registered with Ray (in every process that

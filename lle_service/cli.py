@@ -1,12 +1,11 @@
-"""``lle-service``: the command line.
+"""``lle-service``: the command line, the top layer of the service.
 
-    lle-service train CONFIG [--tracking-uri URI] [--address ADDR] [--set PATH=VALUE]...
-    lle-service validate CONFIG...
-    lle-service attention CHECKPOINT [--env NAME] [--episodes N] [--out DIR]
-    lle-service envs [--json]
-    lle-service report --experiment NAME | --sweep-id ID [--out DIR] [--no-checkpoints] ...
-    lle-service sweep SWEEP [--resume] [--tracking-uri URI] [--address ADDR] [--storage PATH]
-    lle-service submit SWEEP --address http://HEAD:8265 ...   |   status JOB   |   logs JOB
+Every subcommand is one line in :data:`COMMANDS`; its arguments and its handler live with the
+layer that does the work (``orchestration.commands``, ``report.commands``) or, for the two
+small config/env commands, here. Only the named command's module is imported, and command
+modules import nothing heavy until their handler runs: ``lle-service --help``,
+``lle-service X --help`` and ``lle-service validate`` never import torch, Ray, MLflow or
+matplotlib (``benchmarks/cli_latency.py`` measures it).
 
 Configs are validated completely (every error, with file, line and field) before Ray or
 MLflow start.
@@ -15,68 +14,65 @@ MLflow start.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 
-from lle_service.config import ConfigError, Experiment, apply_overrides, load_config
+#: name -> (one-line help, module defining ``register_<name>(parser)``; None: this module).
+COMMANDS: dict[str, tuple[str, str | None]] = {
+    "train": ("train one experiment and log it to MLflow", "lle_service.orchestration.commands"),
+    "validate": ("check experiment/sweep files, print every error", None),
+    "envs": ("list the registered environments", None),
+    "sweep": ("run a sweep file with Ray Tune (one MLflow run per trial)",
+              "lle_service.orchestration.commands"),
+    "submit": ("run a sweep on a Ray cluster as a Ray job", "lle_service.orchestration.commands"),
+    "status": ("status of a submitted job", "lle_service.orchestration.commands"),
+    "logs": ("logs of a submitted job", "lle_service.orchestration.commands"),
+    "report": ("figures and tables of an experiment or sweep, from MLflow",
+               "lle_service.report.commands"),
+    "attention": ("attention maps of a SAC-LLE checkpoint", "lle_service.report.commands"),
+}
 
 
-def _cmd_validate(args: argparse.Namespace) -> int:
+def print_config_errors(errors: list[str]) -> int:
+    """Print a ConfigError's lines to stderr; the exit code of a user's mistake (2)."""
+    for line in errors:
+        print(line, file=sys.stderr)
+    return 2
+
+
+# ---- validate, envs ---------------------------------------------------------------------
+
+
+def _run_validate(args: argparse.Namespace) -> int:
+    from lle_service.config import ConfigError, Experiment, load_config
+
     failed = False
     for path in args.configs:
         try:
             config = load_config(path)
+            trials = None if isinstance(config, Experiment) else len(config.expand())
         except ConfigError as err:
             failed = True
             print(f"INVALID {path}: {len(err.errors)} error(s)", file=sys.stderr)
             for line in err.errors:
                 print(f"  {line}", file=sys.stderr)
             continue
-        if isinstance(config, Experiment):
+        if trials is None:
             print(f"OK {path}: experiment {config.run_name} "
                   f"({config.stop.env_steps:,} env steps, protocol {config.protocol.preset})")
         else:
-            n = len(config.expand())
-            print(f"OK {path}: sweep '{config.name}' with {n} trial(s)")
+            print(f"OK {path}: sweep '{config.name}' with {trials} trial(s)")
     return 1 if failed else 0
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
-    try:
-        config = load_config(args.config)
-        if not isinstance(config, Experiment):
-            raise ConfigError([f"{args.config}: is a sweep file (it has base/grid); "
-                               "`lle-service train` takes one experiment"])
-        if args.set:
-            config = apply_overrides(config, args.set)
-        if args.no_tracking:
-            config.tracking.enabled = False
-    except ConfigError as err:
-        for line in err.errors:
-            print(line, file=sys.stderr)
-        return 2
-    from lle_service.training import train
-
-    result = train(
-        config,
-        tracking_uri=args.tracking_uri,
-        ray_address=args.address,
-        progress=None if args.quiet else (lambda line: print(line, flush=True)),
-    )
-    summary = {
-        "run_id": result.run_id,
-        "env_steps": result.env_steps,
-        "updates": result.num_updates,
-        "wall_s": round(result.wall_s, 1),
-        "env_steps_per_s": round(result.env_steps_per_s, 1),
-        "final_eval_return": result.final_eval_return,
-        "checkpoint": result.checkpoint,
-    }
-    print(json.dumps(summary, indent=2))
-    return 0
+def register_validate(p: argparse.ArgumentParser) -> None:
+    p.description = "Validate config files; exits 1 if any is invalid."
+    p.add_argument("configs", nargs="+", metavar="CONFIG", help="YAML file(s)")
+    p.set_defaults(func=_run_validate)
 
 
-def _cmd_envs(args: argparse.Namespace) -> int:
+def _run_envs(args: argparse.Namespace) -> int:
     from lle_service.envs import describe_env, known_env_names
 
     rows = [describe_env(name) for name in known_env_names()]
@@ -93,92 +89,36 @@ def _cmd_envs(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_attention(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from lle_service.analysis import attention_report
-    from lle_service.tracking import log_artifacts_to_run
-
-    out = Path(args.out or Path(args.checkpoint) / "attention")
-    try:
-        maps, files, meta = attention_report(args.checkpoint, episodes=args.episodes,
-                                             out_dir=out, env_name=args.env)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    for path in files:
-        print(f"wrote {path}")
-    if not args.no_tracking and meta.get("run_id"):
-        uri = log_artifacts_to_run(meta["run_id"], out, "attention",
-                                   cli_uri=args.tracking_uri, stored_uri=meta.get("tracking_uri"))
-        print(f"logged to MLflow run {meta['run_id']} at {uri} under attention/")
-    return 0
+def register_envs(p: argparse.ArgumentParser) -> None:
+    p.description = "List environments with observation/action dims."
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_run_envs)
 
 
-def build_parser() -> argparse.ArgumentParser:
+# ---- dispatch ---------------------------------------------------------------------------
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser with every subcommand listed; only ``command``'s arguments are added
+    (importing its module), so listing the commands imports none of them."""
     parser = argparse.ArgumentParser(
         prog="lle-service",
-        description="SAC-LLE experiments on RLlib: train, validate configs, list envs.",
+        description="SAC-LLE experiments on RLlib: train, sweep with Ray Tune, submit to a "
+                    "Ray cluster, report from MLflow.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    p = sub.add_parser("train", help="train one experiment and log it to MLflow",
-                       description="Train one experiment (YAML) and log it to MLflow.")
-    p.add_argument("config", help="experiment YAML file")
-    p.add_argument("--tracking-uri", default=None,
-                   help="MLflow tracking URI (default: tracking.uri, then "
-                        "$MLFLOW_TRACKING_URI, then sqlite:///./mlflow.db)")
-    p.add_argument("--address", default=None,
-                   help="Ray cluster address (default: $RAY_ADDRESS, else in-process Ray)")
-    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
-                   help="override a config value, e.g. --set stop.env_steps=2000 "
-                        "(repeatable; values are parsed as YAML)")
-    p.add_argument("--no-tracking", action="store_true", help="do not log to MLflow")
-    p.add_argument("--quiet", action="store_true", help="no per-iteration progress lines")
-    p.set_defaults(func=_cmd_train)
-
-    p = sub.add_parser("validate", help="check experiment/sweep files, print every error",
-                       description="Validate config files; exits 1 if any is invalid.")
-    p.add_argument("configs", nargs="+", metavar="CONFIG", help="YAML file(s)")
-    p.set_defaults(func=_cmd_validate)
-
-    p = sub.add_parser("attention", help="attention maps of a SAC-LLE checkpoint",
-                       description="Roll out a checkpoint's deterministic policy, record the "
-                                   "fusion's self-attention and write heatmaps of the early, "
-                                   "middle and late thirds of the episodes (PNG + .npz); logs "
-                                   "them to the checkpoint's MLflow run under attention/.")
-    p.add_argument("checkpoint", help="checkpoint folder printed by `lle-service train`")
-    p.add_argument("--env", default=None,
-                   help="environment to roll out in (default: the run's own)")
-    p.add_argument("--episodes", type=int, default=3, help="episodes to average (default 3)")
-    p.add_argument("--out", default=None, help="output folder (default: CHECKPOINT/attention)")
-    p.add_argument("--tracking-uri", default=None,
-                   help="MLflow tracking URI (default: the one the run used, then "
-                        "$MLFLOW_TRACKING_URI, then sqlite:///./mlflow.db)")
-    p.add_argument("--no-tracking", action="store_true", help="do not log to MLflow")
-    p.set_defaults(func=_cmd_attention)
-
-    p = sub.add_parser("envs", help="list the registered environments",
-                       description="List environments with observation/action dims "
-                                   "(constructs each once).")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.set_defaults(func=_cmd_envs)
+    for name, (help_line, module_name) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_line, description=help_line)
+        if name == command:
+            module = importlib.import_module(module_name) if module_name else sys.modules[__name__]
+            getattr(module, f"register_{name}")(p)
     return parser
 
 
-#: Modules that add their own subcommands: each has ``add_commands(subparsers)``, which
-#: registers parsers whose ``func(args) -> int`` runs the command (imports stay lazy).
-COMMAND_MODULES: list[str] = ["lle_service.report", "lle_service.sweep", "lle_service.jobs"]
-
-
 def main(argv: list[str] | None = None) -> int:
-    import importlib
-
-    parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).add_commands(sub)
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command if command in COMMANDS else None).parse_args(argv)
     return args.func(args)
 
 

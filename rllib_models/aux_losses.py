@@ -1,4 +1,4 @@
-"""Auxiliary-loss baselines on the shared backbone (paper §4.1; DESIGN.md §4 "Baselines").
+"""Auxiliary-loss baselines on the shared backbone (paper §4.1; docs/design.md §4 "Baselines").
 
 Each baseline is one small ``AuxiliaryLoss`` subclass registered by method name. It acts on
 the backbone's encoder output z = e_r(x) (the critic step's features, with gradients), its
@@ -80,7 +80,7 @@ def make_auxiliary_loss(name: str, **kwargs: Any) -> AuxiliaryLoss:
 
 
 # --------------------------------------------------------------------------------------
-# The baselines (DESIGN.md §4 "Baselines"). Shapes: B batch, D obs dim, A action dim,
+# The baselines (docs/design.md §4 "Baselines"). Shapes: B batch, D obs dim, A action dim,
 # d = feature_dim; every extra network is one hidden layer of ``settings["hidden"]`` (256),
 # the depth of the backbone's encoder D -> 256 -> d.
 # --------------------------------------------------------------------------------------

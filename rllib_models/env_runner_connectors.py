@@ -6,7 +6,7 @@ NumpyToTensor) and module-to-env pipeline (GetActions, TensorToNumpy,
 UnBatchToIndividualItems, RemoveSingleTsTimeRankFromBatch, NormalizeAndClipActions,
 ListifyDataForVectorEnv) are general over multi-agent, recurrent and dict-space cases; for
 our flat Box observations and tanh-Gaussian policy they cost ~5% of a UTD-1 training step
-(profiled, DESIGN.md §7 lists ~1 ms per env step). These two pieces do the same work for
+(profiled, docs/design.md §7 lists ~1 ms per env step). These two pieces do the same work for
 our case:
 
 * ``LatestObservationsToTensor``: the latest observation of each vector sub-env's episode

@@ -1,5 +1,5 @@
 """Fusion of the reward features z_rew [B, d] and the LLE features z_lle [B, d] (paper §3.3,
-its fusion ablation; DESIGN.md §4).
+its fusion ablation; docs/design.md §4).
 
 Every fusion maps f_cat = [z_rew ; z_lle] in R^{2d} (reward features at indices 0..d-1, LLE
 features at d..2d-1) to a representation of the same width 2d, so the actor and critic heads

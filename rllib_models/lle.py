@@ -1,6 +1,6 @@
 """The LLE mathematics of SAC-LLE as pure torch functions (paper §3, eqs. 1-3, Algorithm 2).
 
-No RLlib imports (DESIGN §2): the RLlib learner, the plain-torch reference loop in
+No RLlib imports (docs/design.md §2): the RLlib learner, the plain-torch reference loop in
 ``benchmarks/`` and the report's metric all call these, so they cannot drift apart.
 Roweis & Saul (2000) is the reading guide for the classic parts.
 
@@ -43,7 +43,7 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------------------------
-# Neighbours (DESIGN §4 "Neighbours")
+# Neighbours (docs/design.md §4 "Neighbours")
 # --------------------------------------------------------------------------------------------
 
 
@@ -124,7 +124,7 @@ def _local_gram(x: Tensor, neighbours: Tensor, mask: Tensor) -> tuple[Tensor, Te
 
 
 def project_sum_to_one(w: Tensor, mask: Tensor) -> Tensor:
-    """Euclidean projection onto {sum_j w_j = 1} over the valid entries (DESIGN §4 Step 1).
+    """Euclidean projection onto {sum_j w_j = 1} over the valid entries (docs/design.md §4 Step 1).
 
     w [B, K], mask [B, K] -> [B, K]: w <- w - (sum(w) - 1) / K_valid on valid entries,
     masked entries 0. Rows with no valid neighbour stay all-zero.
@@ -231,7 +231,7 @@ def solve_weights_gradient_descent(
     safeguard: bool = True,
     initial_loss: float | None = None,
 ) -> tuple[Tensor, SolveInfo]:
-    """Algorithm 2's W loop (the paper's W solver, DESIGN §4 Step 1).
+    """Algorithm 2's W loop (the paper's W solver, docs/design.md §4 Step 1).
 
     x [B, D], neighbours [B, K, D], mask [B, K] -> W [B, K] (detached, x's dtype; rows sum to
     one over valid neighbours, masked entries 0, rows without a valid neighbour all 0) and a
@@ -313,7 +313,7 @@ def solve_weights_closed_form(
     reg: float = 1e-3,
     floor: float = 1e-10,
 ) -> Tensor:
-    """Classic regularised LLE weights (Roweis & Saul 2000; DESIGN §4 `w_solver: closed_form`).
+    """Classic regularised LLE weights (Roweis & Saul 2000; docs/design.md §4 `w_solver: closed_form`).
 
     x [B, D], neighbours [B, K, D], mask [B, K] -> W [B, K] (detached, x's dtype), rows
     summing to one over valid neighbours, masked entries 0, rows with no valid neighbour 0.
@@ -366,7 +366,7 @@ def weighted_neighbour_sum(w: Tensor, mask: Tensor, values: Tensor) -> Tensor:
 
 
 def lle_embedding_loss(z: Tensor, z_neighbours: Tensor, w: Tensor, mask: Tensor) -> Tensor:
-    """Eq. 2 with DESIGN §4's mean over states: L_z = mean_i || z_i - sum_j w_ij z_j ||^2.
+    """Eq. 2 with docs/design.md §4's mean over states: L_z = mean_i || z_i - sum_j w_ij z_j ||^2.
 
     z [B, d], z_neighbours [B, K, d], w [B, K], mask [B, K] -> scalar.
     Gradients flow through z_i AND the z_j (both come from the LLE encoder); w is a constant
@@ -387,7 +387,7 @@ def lle_embedding_loss(z: Tensor, z_neighbours: Tensor, w: Tensor, mask: Tensor)
 
 
 def reconstruction_loss(x: Tensor, x_reconstructed: Tensor) -> Tensor:
-    """Eq. 3 with DESIGN §4's mean over states: L_rec = mean_i || x_i - A z_i ||^2.
+    """Eq. 3 with docs/design.md §4's mean over states: L_rec = mean_i || x_i - A z_i ||^2.
 
     x, x_reconstructed (= A z_i, the linear decoder's output) [B, D] -> scalar. The squared
     norm sums over the D observation dims (so this is D x F.mse_loss).

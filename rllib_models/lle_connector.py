@@ -1,4 +1,4 @@
-"""The LLE learner connector: temporal-neighbour columns for the LLE update (DESIGN.md §4).
+"""The LLE learner connector: temporal-neighbour columns for the LLE update (docs/design.md §4).
 
 Adds, for every state of the batch,
 
@@ -11,7 +11,7 @@ It works on both of RLlib's learner paths:
 * **episodes** (``Learner.update(episodes=...)``, RLlib's own pipeline): it sits before
   ``BatchIndividualItems`` and derives the neighbours of each step from its episode, in the
   same per-episode order ``AddObservationsFromEpisodesToBatch`` adds the observations;
-* **batch** (DESIGN.md §7: ``Learner.update(batch=...)`` skips the pipeline): the ring
+* **batch** (docs/design.md §7: ``Learner.update(batch=...)`` skips the pipeline): the ring
   buffer already gathered the neighbours by index arithmetic, so the piece validates them and
   adds the weights; the SAC-LLE learner calls this piece itself for its LLE update.
 """

@@ -1,4 +1,4 @@
-"""Array-backed replay buffer (DESIGN.md §7).
+"""Array-backed replay buffer (docs/design.md §7).
 
 Transitions live in preallocated numpy ring arrays; sampling is index arithmetic and the
 memory is the raw size of what is stored. Each slot also records the episode it came from
@@ -167,7 +167,7 @@ class TransitionRingBuffer:
         return out
 
     def neighbours(self, idx: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
-        """Temporal neighbours of the slots ``idx`` (DESIGN.md §4 "Neighbours").
+        """Temporal neighbours of the slots ``idx`` (docs/design.md §4 "Neighbours").
 
         The window of ``window`` consecutive steps around each step never crosses an
         episode boundary (nor a slot evicted from the ring) and slides inwards at the

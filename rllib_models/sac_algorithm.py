@@ -1,4 +1,4 @@
-"""SAC on the shared backbone with the data path of DESIGN.md §7.
+"""SAC on the shared backbone with the data path of docs/design.md §7.
 
 ``BackboneSAC.training_step`` samples env steps with RLlib's env runners, writes them into
 the array-backed ``TransitionRingBuffer``, samples the protocol's minibatches in one call
@@ -159,7 +159,7 @@ class BackboneSACConfig(SACConfig):
         )
         if self.lle:
             # Before batching, so the episodes path adds per-episode items in the same order
-            # as the observations (DESIGN.md §7 batch path: the learner calls it itself).
+            # as the observations (docs/design.md §7 batch path: the learner calls it itself).
             pipeline.insert_before(
                 BatchIndividualItems,
                 AddLLENeighbourColumns(

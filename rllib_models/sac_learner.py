@@ -1,7 +1,7 @@
 """The SAC learner for the shared backbone.
 
 Subclasses RLlib's ``SACTorchLearner`` and overrides the few hooks whose stock behaviour
-does not fit (DESIGN.md §4, §7):
+does not fit (docs/design.md §4, §7):
 
 * ``configure_optimizers_for_module``: the optimizer split of the backbone. The critic
   optimizer owns the reward encoder and both Q heads (the representation is trained by
@@ -42,7 +42,7 @@ from rllib_models.sac_update import (
 )
 
 COUNTERS_STATE_KEY = "backbone_sac_counters"
-#: The columns one SAC step reads (DESIGN.md §7 batches carry exactly these).
+#: The columns one SAC step reads (docs/design.md §7 batches carry exactly these).
 _SAC_COLUMNS = (Columns.OBS, Columns.ACTIONS, Columns.REWARDS, Columns.NEXT_OBS,
                 Columns.TERMINATEDS)
 
@@ -156,7 +156,7 @@ class BackboneSACLearner(SACTorchLearner):
         self._stat_counts.clear()
 
     def update(self, *args: Any, **kwargs: Any):
-        """``Learner.update``, with a direct path for DESIGN.md §7's ready batches.
+        """``Learner.update``, with a direct path for docs/design.md §7's ready batches.
 
         For a numpy ``MultiAgentBatch`` split into minibatches in order (one epoch, no
         shuffle), the batch is converted to tensors once and sliced into contiguous

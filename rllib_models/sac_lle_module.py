@@ -1,4 +1,4 @@
-"""The dual-representation RLModule of SAC-LLE (paper §3; DESIGN.md §4).
+"""The dual-representation RLModule of SAC-LLE (paper §3; docs/design.md §4).
 
     obs x [B, D] -> reward encoder e_r : D -> 256 -> d  -> z_rew [B, d]   (trained by the critic)
                  -> LLE encoder    e_lle: D -> 256 -> d  -> z_lle [B, d]   (trained by L_z, L_rec only)

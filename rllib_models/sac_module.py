@@ -1,4 +1,4 @@
-"""The shared SAC backbone as an RLlib RLModule (DESIGN.md §4).
+"""The shared SAC backbone as an RLlib RLModule (docs/design.md §4).
 
     obs x [B, D] -> reward encoder e_r: D -> 256 -> d  ->  f(s) [B, d]
     actor head:   f(s).detach()      -> 256 -> 256 -> (mean, log_std) [B, 2A]

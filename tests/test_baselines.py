@@ -1,4 +1,4 @@
-"""The auxiliary-loss baselines (issue 6; DESIGN.md §4 "Baselines"): each loss trains the
+"""The auxiliary-loss baselines (issue 6; docs/design.md §4 "Baselines"): each loss trains the
 encoder and the actor loss does not, each loss can learn a learnable target, SPR's target
 moves only by its EMA, DBC's distance is a symmetric pseudometric, no auxiliary network
 reaches the inference module, the schema validates the methods and settings, and each
@@ -16,7 +16,7 @@ from mlflow.tracking import MlflowClient
 
 from lle_service.builder import model_config_for
 from lle_service.config import ConfigError, Experiment, parse_config
-from lle_service.methods import METHODS, known_methods
+from lle_service.config.methods import METHODS, known_methods
 from rllib_models.aux_losses import bisimulation_distance, gaussian_w2
 from rllib_models.sac_losses import actor_loss, squashed_gaussian_sample
 from rllib_models.sac_module import SACBackboneRLModule
@@ -329,7 +329,7 @@ def test_schema_knows_the_baselines_and_rejects_bad_names_and_settings():
 @pytest.mark.parametrize("method", BASELINES)
 def test_baseline_trains_end_to_end_and_logs_its_aux_metric(method, ray_local, mlflow_server,
                                                             in_tmp_cwd):
-    from lle_service.training import train
+    from lle_service.orchestration.training import train
 
     tiny = [16]
     exp = Experiment.model_validate({

@@ -71,25 +71,16 @@ def assert_project_image(image: str) -> None:
 
 def assert_sweep_command(command: str) -> None:
     """``lle-service sweep FILE ...``: a real subcommand, a shipped sweep file that validates."""
-    from lle_service.cli import COMMAND_MODULES, build_parser
+    from lle_service.cli import build_parser
 
     args = shlex.split(command)
     assert args[:2] == ["lle-service", "sweep"], command
-    assert "lle_service.sweep" in COMMAND_MODULES
     path = args[2]
     if path.startswith(IMAGE_DIR + "/"):
         path = path[len(IMAGE_DIR) + 1:]
     sweep = load_config(REPO / path)
     assert isinstance(sweep, Sweep), path
-    import argparse
-
-    parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    import importlib
-
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).add_commands(sub)
-    parsed = parser.parse_args(args[1:])  # flags exist
+    parsed = build_parser("sweep").parse_args(args[1:])  # flags exist
     assert parsed.command == "sweep"
 
 

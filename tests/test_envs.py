@@ -1,4 +1,4 @@
-"""Tests of the environment registry (lle_service.envs, DESIGN.md §6).
+"""Tests of the environment registry (lle_service.envs, docs/design.md §6).
 
 Real environments throughout (robosuite Lift included; ~1-2 s per Lift construction).
 """

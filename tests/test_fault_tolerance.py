@@ -93,7 +93,7 @@ def test_restore_gets_module_optimizers_counters_and_buffer_only_if_stored(
     import torch
 
     from lle_service.builder import build_algorithm_config
-    from lle_service.training import LoopState, TrainingLoop
+    from lle_service.orchestration.training import LoopState, TrainingLoop
 
     exp = Experiment.model_validate({
         **TINY, "env": "Pendulum-v1", "method": "sac", "seed": 3,

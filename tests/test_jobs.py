@@ -13,7 +13,7 @@ import pytest
 import yaml
 from mlflow.tracking import MlflowClient
 
-from lle_service.jobs import (
+from lle_service.orchestration.jobs import (
     find_auth_token,
     pinned_requirements,
     runtime_env,

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 
 from rllib_models.replay_buffer import TransitionRingBuffer

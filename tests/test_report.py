@@ -358,7 +358,7 @@ def test_report_from_checkpoints_draws_attention_and_local_reconstruction_error(
     ray_local, mlflow_server, in_tmp_cwd
 ):
     from lle_service.config import Experiment
-    from lle_service.training import train
+    from lle_service.orchestration.training import train
 
     for method in ("sac", "sac_lle"):
         experiment = Experiment.model_validate({

@@ -1,5 +1,5 @@
 """The learner: targets move once per minibatch update (or per target period), the optimizer
-split trains what DESIGN.md §4 says, the inference-only module carries no learner parts, and
+split trains what docs/design.md §4 says, the inference-only module carries no learner parts, and
 non-finite losses never reach the weights."""
 
 from __future__ import annotations
@@ -7,10 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
-from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
+from ray.rllib.policy.sample_batch import MultiAgentBatch
 
 pytestmark = pytest.mark.integration
 
@@ -148,7 +147,7 @@ def test_non_finite_reward_skips_the_update_and_keeps_weights_finite(ray_local):
 
 
 def test_fast_batch_path_computes_the_same_update_as_the_straightforward_paths(ray_local):
-    """DESIGN.md §7's direct batch path (BackboneSACLearner.update) against (a) RLlib's own
+    """docs/design.md §7's direct batch path (BackboneSACLearner.update) against (a) RLlib's own
     Learner.update minibatch iterator and (b) plain calls of sac_update on a copy of the
     module: the same parameters after three minibatch updates, from the same state and RNG."""
     import copy

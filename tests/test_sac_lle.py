@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
@@ -285,8 +284,7 @@ def test_sac_lle_training_logs_lle_metrics_and_checkpoint_restores_lle_optimizer
         ray_local, mlflow_server, in_tmp_cwd):
     from mlflow.tracking import MlflowClient
 
-    from lle_service.training import train
-    from rllib_models.sac_algorithm import BackboneSAC
+    from lle_service.orchestration.training import train
 
     exp = lle_experiment(stop={"env_steps": 500}, eval={"episodes": 1},
                          tracking={"enabled": True, "experiment": "test-lle",

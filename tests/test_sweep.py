@@ -16,10 +16,10 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 from lle_service.config import Experiment, Sweep, load_config
-from lle_service.methods import METHODS
-from lle_service.sweep import (
+from lle_service.config.methods import METHODS
+from lle_service.orchestration.sweep.driver import run_sweep
+from lle_service.orchestration.sweep.specs import (
     point_experiment,
-    run_sweep,
     trial_experiment,
     trial_resources,
     trial_specs,

@@ -13,7 +13,7 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 from lle_service.config import Experiment
-from lle_service.training import train
+from lle_service.orchestration.training import train
 
 pytestmark = pytest.mark.integration
 

@@ -1,6 +1,6 @@
 # The paper's Dexterous Gym results: the catch tasks (Block/Egg/Pen x CatchOverarm/
 # CatchUnderarm, dense rewards, `lle-service envs`) x every method x 10 seeds under the
-# default protocol (DESIGN.md §5: CleanRL-style SAC, UTD 1, batch 256, 5,000 random steps;
+# default protocol (docs/design.md §5: CleanRL-style SAC, UTD 1, batch 256, 5,000 random steps;
 # horizon 75). 720 trials.
 #   lle-service submit tune_configs/paper_dexgym.yaml --address http://HEAD:8265 \
 #       --tracking-uri http://MLFLOW:5000 --storage s3://BUCKET/ray_results

@@ -1,10 +1,10 @@
 # The paper's Robosuite results: Lift, NutAssembly, PickPlace, Stack x every method x 10
-# seeds under the robosuite protocol (DESIGN.md §5: 3,300 random steps, then cycles of 2,500
+# seeds under the robosuite protocol (docs/design.md §5: 3,300 random steps, then cycles of 2,500
 # env steps and 1,000 updates of batch 128; horizon 500). 480 trials.
 #   lle-service submit tune_configs/paper_robosuite.yaml --address http://HEAD:8265 \
 #       --tracking-uri http://MLFLOW:5000 --storage s3://BUCKET/ray_results
 # The paper does not state the training length; 500,000 env steps is our choice. The paper's
-# backbone (d = 128, one attention token per feature) is GPU-sized (DESIGN.md §4).
+# backbone (d = 128, one attention token per feature) is GPU-sized (docs/design.md §4).
 name: paper-robosuite
 base:
   protocol: robosuite

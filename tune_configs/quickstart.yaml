@@ -3,7 +3,7 @@
 env: Pendulum-v1
 method: sac
 protocol:
-  preset: default        # the paper's UTD-1 protocol (DESIGN.md §5) ...
+  preset: default        # the paper's UTD-1 protocol (docs/design.md §5) ...
   learning_starts: 1000  # ... warmed up faster for a 200-step-episode task
 seed: 0
 stop:

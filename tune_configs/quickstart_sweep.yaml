@@ -5,7 +5,7 @@ name: quickstart-sweep
 base:
   env: Pendulum-v1
   protocol:
-    preset: default          # the paper's UTD-1 protocol (DESIGN.md §5) ...
+    preset: default          # the paper's UTD-1 protocol (docs/design.md §5) ...
     learning_starts: 1000    # ... warmed up faster for a 200-step-episode task
     batch_size: 128
     lle_batch_size: 256
@@ -15,7 +15,7 @@ base:
     actor_hidden: [64, 64]
     critic_hidden: [64, 64]
   lle:
-    token_size: 8            # 64 fused features -> 8 attention tokens (DESIGN.md §4)
+    token_size: 8            # 64 fused features -> 8 attention tokens (docs/design.md §4)
     n_max_w: 20
     n_max_z: 20
   stop:

@@ -1,4 +1,4 @@
-"""Environment registry (DESIGN.md §6; tables and layouts in docs/environments.md).
+"""Environment registry (docs/design.md §6; tables and layouts in docs/environments.md).
 
 Every env made here is a proper ``gymnasium.Env`` with a flat float32 ``Box`` observation space
 (observations are float32 and inside it) and a float32 ``Box`` action space; a given ``horizon``

@@ -23,14 +23,14 @@ from .gymnasium_envs import GymnasiumOptions, make_gymnasium_env
 from .robosuite_envs import ROBOSUITE_DEFAULT_HORIZON, RobosuiteOptions, make_robosuite_env
 from .spec import EnvSpec, UnknownEnvironmentError
 
-# Gymnasium smoke environments (DESIGN.md §6): (registered gymnasium id, description).
+# Gymnasium smoke environments (docs/design.md §6): (registered gymnasium id, description).
 _GYMNASIUM_ENVS: tuple[tuple[str, str], ...] = (
     ("Pendulum-v1", "Classic-control pendulum swing-up; 3-d obs, 1-d torque, 200 steps."),
     ("InvertedPendulum-v5", "MuJoCo cart-pole balance; 4-d obs, 1-d force, 1000 steps."),
     ("HalfCheetah-v5", "MuJoCo planar cheetah running; 17-d obs, 6-d torques, 1000 steps."),
 )
 
-# Robosuite tasks (DESIGN.md §6), Panda, BASIC controller: (registry name = robosuite env name,
+# Robosuite tasks (docs/design.md §6), Panda, BASIC controller: (registry name = robosuite env name,
 # description, (obs dim, action dim) with the default obs_keys object-state + robot0_proprio-state).
 # The dims are measured (tests/test_envs.py rebuilds each task and compares) and documented in
 # docs/environments.md; object-state is the task's part, robot0_proprio-state is always 50.
@@ -87,7 +87,7 @@ for _task, _description, (_obs_dim, _action_dim) in _ROBOSUITE_TASKS:
         )
     )
 
-# Dexterous Gym catch and hand-over tasks (DESIGN.md §6), also gymnasium ids lle/<name>.
+# Dexterous Gym catch and hand-over tasks (docs/design.md §6), also gymnasium ids lle/<name>.
 register_gymnasium_ids()
 for _dex_task in DEXGYM_TASKS:
     _obs_dim, _action_dim = declared_dims(_dex_task)

@@ -1,4 +1,4 @@
-"""Robosuite 1.5.2 manipulation tasks as proper ``gymnasium.Env`` s (DESIGN.md §6).
+"""Robosuite 1.5.2 manipulation tasks as proper ``gymnasium.Env`` s (docs/design.md §6).
 
 Settings: Panda, ``BASIC`` composite controller (``load_composite_controller_config``),
 ``use_camera_obs=False``, ``has_renderer=False``, ``has_offscreen_renderer=False``,
@@ -59,7 +59,7 @@ _ROBOSUITE_LOGGER_NAME = "robosuite_logs"  # robosuite.utils.log_utils.DefaultLo
 
 
 class RobosuiteOptions(BaseModel):
-    """Options of a robosuite task (DESIGN.md §6 defaults)."""
+    """Options of a robosuite task (docs/design.md §6 defaults)."""
 
     model_config = ConfigDict(extra="forbid")
 

@@ -14,7 +14,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from lle_service.report_stats import CurveStats, IntervalEstimate, numeric_values  # noqa: E402
+from lle_service.report.stats import (  # noqa: E402
+    CurveStats,
+    IntervalEstimate,
+    numeric_values,
+)
 
 _FIXED_COLOURS = {
     "sac_lle": "#d62728", "sac": "#1f77b4", "sac_lle_joint": "#ff7f0e", "concat": "#2ca02c",

@@ -2,7 +2,7 @@
 
 This table is the schema's source of truth for which names are valid; the builder
 (`lle_service.builder`) turns an entry into RLlib settings. Every method shares the backbone
-of DESIGN.md §4, so two methods differ exactly in what their entry says.
+of docs/design.md §4, so two methods differ exactly in what their entry says.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ METHODS: dict[str, Method] = {
                           fusion="scalar_gate"),
     "no_regularizer": Method("Regularizer ablation: SAC-LLE with lambda_rec = 0 (no eq. 3).",
                              fusion="self_attention", lambda_rec=0.0),
-    # Auxiliary-loss baselines (paper §4.1, DESIGN.md §4): SAC plus one loss on z = e_r(x).
+    # Auxiliary-loss baselines (paper §4.1, docs/design.md §4): SAC plus one loss on z = e_r(x).
     "sac_recon": Method("Baseline: SAC + reconstruction of x from z (decoder, MSE).",
                         auxiliary="sac_recon"),
     "sac_next": Method("Baseline: SAC + next-observation prediction from [z, a] (MSE).",

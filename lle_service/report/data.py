@@ -10,7 +10,7 @@ from pathlib import Path
 from mlflow.entities import Run, ViewType
 from mlflow.tracking import MlflowClient
 
-from lle_service.report_stats import Series, series_from_points
+from lle_service.report.stats import Series, series_from_points
 
 #: Tag that marks a report run (never read back as a training run).
 REPORT_TAG = "lle_service.report"

@@ -2,7 +2,7 @@
 vs ``sac_lle`` (the paper's histogram) and the attention maps of ``sac_lle``.
 
 Each analysed run's ``checkpoint/`` artifact is loaded and its deterministic policy rolled
-out on a fresh env with held-out seeds (:func:`lle_service.analysis.rollout`). The embedding
+out on a fresh env with held-out seeds (:func:`lle_service.rollout.rollout`). The embedding
 whose neighbourhood structure is measured:
 
 * ``sac``: the reward encoder's features f(s) = e_r(s) (``module.features``), the only
@@ -26,8 +26,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from lle_service.analysis import rollout, stage_means
 from lle_service.checkpoints import load_checkpoint
+from lle_service.report.attention import stage_means
+from lle_service.rollout import rollout
 from rllib_models.lle import local_reconstruction_error
 
 #: Methods whose embedding is measured, and how each is described in the report.

@@ -17,17 +17,14 @@ the job's runtime_env (job specs are visible in the dashboard). See deploy/READM
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from lle_service.config import ConfigError, Sweep, load_config
+from lle_service.config import ConfigError
 
 #: What the job's working_dir holds (relative to the project root).
 PROJECT_FILES = ("lle_service", "rllib_models", "tune_configs", "pyproject.toml",
@@ -101,17 +98,17 @@ def job_client(address: str | None):
     headers = {"Authorization": f"Bearer {token}"} if token else None
     try:
         return JobSubmissionClient(_address(address), headers=headers)
-    except _client_errors() as err:
-        raise ConfigError([_explain(err, token)]) from None
+    except client_errors() as err:
+        raise ConfigError([explain_client_error(err, token)]) from None
 
 
-def _client_errors() -> tuple[type[BaseException], ...]:
+def client_errors() -> tuple[type[BaseException], ...]:
     from ray.exceptions import AuthenticationError
 
     return (ConnectionError, RuntimeError, AuthenticationError)
 
 
-def _explain(err: BaseException, token: str | None) -> str:
+def explain_client_error(err: BaseException, token: str | None) -> str:
     text = str(err).strip()
     if "Authentication" in text or "401" in text or "403" in text:
         how = ("the token sent was refused (is it the head's?)" if token else
@@ -174,13 +171,7 @@ def runtime_env(working_dir: str, *, pip: bool, env_vars: dict[str, str] | None 
     return env
 
 
-def _print_errors(err: ConfigError) -> int:
-    for line in err.errors:
-        print(line, file=sys.stderr)
-    return 2
-
-
-def _follow(client: Any, job_id: str, poll_s: float = 2.0) -> str:
+def follow_job_logs(client: Any, job_id: str, poll_s: float = 2.0) -> str:
     """Print the job's logs as they grow until it ends; returns its final status."""
     shown = 0
     while True:
@@ -193,135 +184,3 @@ def _follow(client: Any, job_id: str, poll_s: float = 2.0) -> str:
         if status in _TERMINAL:
             return status
         time.sleep(poll_s)
-
-
-def _cmd_submit(args: argparse.Namespace) -> int:
-    try:
-        config = load_config(args.sweep)
-        if not isinstance(config, Sweep):
-            raise ConfigError([f"{args.sweep}: is an experiment file (no base/grid); "
-                               "`lle-service submit` takes a sweep"])
-        config.expand()
-    except ConfigError as err:
-        return _print_errors(err)
-    try:
-        client = job_client(args.address)
-    except ConfigError as err:
-        return _print_errors(err)
-    server = getattr(client, "_server_ray_version", None)
-    pinned = pinned_ray_version()
-    if server and server != pinned:
-        print(f"warning: the cluster runs Ray {server}, the project pins {pinned}",
-              file=sys.stderr)
-    env_vars = {}
-    if args.tracking_uri is None and os.environ.get("MLFLOW_TRACKING_URI"):
-        env_vars["MLFLOW_TRACKING_URI"] = os.environ["MLFLOW_TRACKING_URI"]
-    if not (args.tracking_uri or env_vars or (config.base.get("tracking") or {}).get("uri")):
-        print("warning: no tracking URI (--tracking-uri, base.tracking.uri or "
-              "$MLFLOW_TRACKING_URI): the runs go to a SQLite file in the job's working "
-              "directory on the head node", file=sys.stderr)
-    with tempfile.TemporaryDirectory(prefix="lle-job-") as staging:
-        rel = stage_working_dir(Path(args.sweep), Path(staging))
-        entrypoint = sweep_entrypoint(rel, tracking_uri=args.tracking_uri,
-                                      storage=args.storage, resume=args.resume)
-        job_id = client.submit_job(
-            entrypoint=entrypoint,
-            runtime_env=runtime_env(staging, pip=args.pip, env_vars=env_vars),
-            submission_id=args.submission_id,
-            metadata={"lle_service.sweep": config.name, "lle_service.file": rel},
-        )
-    print(f"submitted job {job_id}: {entrypoint}", flush=True)
-    if args.no_wait:
-        print(f"follow it with: lle-service logs {job_id} --follow --address ...; "
-              f"status: lle-service status {job_id} --address ...")
-        return 0
-    try:
-        status = _follow(client, job_id)
-    except KeyboardInterrupt:
-        print(f"\nstopped following; the job goes on: lle-service status {job_id}",
-              file=sys.stderr)
-        return 130
-    print(f"job {job_id} {status}", flush=True)
-    return 0 if status == "SUCCEEDED" else 1
-
-
-def _cmd_status(args: argparse.Namespace) -> int:
-    try:
-        client = job_client(args.address)
-        info = client.get_job_info(args.job)
-    except ConfigError as err:
-        return _print_errors(err)
-    except _client_errors() as err:
-        print(_explain(err, find_auth_token()), file=sys.stderr)
-        return 2
-    data = {"job": args.job, "status": str(info.status.value), "message": info.message,
-            "entrypoint": info.entrypoint, "start_time": info.start_time,
-            "end_time": info.end_time, "metadata": info.metadata}
-    if args.json:
-        print(json.dumps(data, indent=2))
-    else:
-        print(f"{args.job}: {data['status']}" + (f" ({info.message})" if info.message else ""))
-        print(f"  entrypoint: {info.entrypoint}")
-    return 0
-
-
-def _cmd_logs(args: argparse.Namespace) -> int:
-    try:
-        client = job_client(args.address)
-        if args.follow:
-            status = _follow(client, args.job)
-            print(f"job {args.job} {status}")
-            return 0
-        sys.stdout.write(client.get_job_logs(args.job))
-    except ConfigError as err:
-        return _print_errors(err)
-    except _client_errors() as err:
-        print(_explain(err, find_auth_token()), file=sys.stderr)
-        return 2
-    return 0
-
-
-def _address_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--address", default=None,
-                   help="the cluster's job server, http://HEAD:8265 (default: "
-                        "$RAY_API_SERVER_ADDRESS, then $RAY_ADDRESS). The auth token comes "
-                        "from $RAY_AUTH_TOKEN, $RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token")
-
-
-def add_commands(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "submit", help="run a sweep on a Ray cluster as a Ray job",
-        description="Validate a sweep here, then submit `lle-service sweep` as a Ray job "
-                    "(the project as working_dir) and follow its logs until it ends.")
-    p.add_argument("sweep", help="sweep YAML file")
-    _address_arg(p)
-    p.add_argument("--tracking-uri", default=None,
-                   help="MLflow tracking URI as seen from the cluster (default: the sweep's "
-                        "base.tracking.uri, then this shell's $MLFLOW_TRACKING_URI)")
-    p.add_argument("--storage", default=DEFAULT_JOB_STORAGE,
-                   help="Tune storage as seen from the cluster: a shared path or s3://... "
-                        "on multi-node clusters; it must outlive the job for --resume "
-                        f"(default: {DEFAULT_JOB_STORAGE} on the head node)")
-    p.add_argument("--resume", action="store_true",
-                   help="resume the sweep (the storage must survive between jobs)")
-    p.add_argument("--pip", action="store_true",
-                   help="also put requirements.lock into the runtime_env (Ray installs it "
-                        "per job, downloading it): for clusters without the pinned image")
-    p.add_argument("--submission-id", default=None, help="job id to use (default: Ray's)")
-    p.add_argument("--no-wait", action="store_true",
-                   help="return after submitting instead of following the logs")
-    p.set_defaults(func=_cmd_submit)
-
-    p = subparsers.add_parser("status", help="status of a submitted job",
-                              description="Status of a Ray job submitted by `submit`.")
-    p.add_argument("job", help="job (submission) id printed by submit")
-    _address_arg(p)
-    p.add_argument("--json", action="store_true", help="print JSON")
-    p.set_defaults(func=_cmd_status)
-
-    p = subparsers.add_parser("logs", help="logs of a submitted job",
-                              description="Logs of a Ray job submitted by `submit`.")
-    p.add_argument("job", help="job (submission) id printed by submit")
-    _address_arg(p)
-    p.add_argument("--follow", action="store_true", help="follow until the job ends")
-    p.set_defaults(func=_cmd_logs)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import html
 import math
+import re
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -17,6 +18,11 @@ th { background: #f2f2f2; }
 img { max-width: 100%; margin: 0.5em 0; border: 1px solid #eee; }
 .note { color: #555; font-size: 0.9em; }
 """
+
+
+def slug(text: str) -> str:
+    """A file-name-safe form of an env or metric name."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "x"
 
 
 def format_cell(value: Any) -> str:

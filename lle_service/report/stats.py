@@ -42,6 +42,8 @@ import numpy as np
 NOT_SWEPT_PARAMS = frozenset({"seed"})
 NOT_SWEPT_PREFIXES = ("tracking.",)
 PROPOSED_METHOD = "sac_lle"
+#: The metric of the learning curves and final scores unless --metric says otherwise.
+DEFAULT_METRIC = "train/episode_return_mean"
 NORMALIZATIONS = ("minmax", "none")
 
 T = TypeVar("T")

@@ -2,7 +2,7 @@
 
 ``train(experiment)`` is what ``lle-service train`` runs; its iteration loop
 (``TrainingLoop``) also runs inside each Tune trial of ``lle-service sweep``
-(``lle_service.sweep``), which adds checkpoints, restores and Tune reports around it.
+(``lle_service.orchestration.sweep``), which adds checkpoints, restores and Tune reports around it.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from lle_service.analysis import rollout
 from lle_service.checkpoints import write_checkpoint_metadata
 from lle_service.config import Experiment
+from lle_service.rollout import rollout
 from lle_service.tracking import RunTracker, redact_uri, resolve_tracking_uri
 
 logger = logging.getLogger(__name__)
@@ -126,7 +126,7 @@ class LoopState:
 
 class TrainingLoop:
     """The iteration loop of one training run, shared by ``lle-service train`` (``train``)
-    and the Tune trials of ``lle-service sweep`` (``lle_service.sweep``).
+    and the Tune trials of ``lle-service sweep`` (``lle_service.orchestration.sweep``).
 
     ``iterations()`` calls ``algo.train()`` until ``stop.env_steps`` (or the time budget),
     evaluates on schedule, logs one metrics row per iteration to ``tracker`` (rows at env
@@ -168,6 +168,7 @@ class TrainingLoop:
             LEARNER_RESULTS,
             NUM_ENV_STEPS_SAMPLED_LIFETIME,
         )
+
         from rllib_models.sac_algorithm import NUM_UPDATES_LIFETIME
 
         exp, st = self.experiment, self.state

@@ -1,0 +1,72 @@
+"""The configuration layer: schema, sweeps, loading and the method table.
+
+Everything a user writes in an experiment or sweep file is validated here, completely and
+before Ray or MLflow start. The modules, bottom up:
+
+* ``methods``: the methods an experiment can name and what each changes;
+* ``schema``: the experiment models (every field documented in one place);
+* ``sweep``: the sweep model and its expansion into experiments;
+* ``errors``: ``ConfigError`` and the one-line error format;
+* ``loading``: YAML files and ``--set`` overrides -> validated models.
+
+This package imports no torch, Ray, MLflow or matplotlib (``lle-service validate`` is fast).
+"""
+
+from lle_service.config.errors import ConfigError, format_validation_error
+from lle_service.config.loading import (
+    apply_overrides,
+    load_config,
+    load_experiment,
+    parse_config,
+)
+from lle_service.config.methods import METHODS, Method, known_methods
+from lle_service.config.schema import (
+    PROTOCOL_PRESETS,
+    AuxiliarySettings,
+    EnvSelection,
+    EvalSettings,
+    Experiment,
+    LLESettings,
+    Protocol,
+    SACSettings,
+    StopCriteria,
+    TrackingSettings,
+)
+from lle_service.config.sweep import (
+    VARIANTS_AXIS,
+    Sweep,
+    SweepCheckpointing,
+    SweepGrid,
+    TrialResources,
+    apply_grid_point,
+    sweep_axes,
+)
+
+__all__ = [
+    "METHODS",
+    "PROTOCOL_PRESETS",
+    "VARIANTS_AXIS",
+    "AuxiliarySettings",
+    "ConfigError",
+    "EnvSelection",
+    "EvalSettings",
+    "Experiment",
+    "LLESettings",
+    "Method",
+    "Protocol",
+    "SACSettings",
+    "StopCriteria",
+    "Sweep",
+    "SweepCheckpointing",
+    "SweepGrid",
+    "TrackingSettings",
+    "TrialResources",
+    "apply_grid_point",
+    "apply_overrides",
+    "format_validation_error",
+    "known_methods",
+    "load_config",
+    "load_experiment",
+    "parse_config",
+    "sweep_axes",
+]

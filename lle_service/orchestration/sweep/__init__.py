@@ -1,0 +1,30 @@
+"""``lle-service sweep``: a sweep file as one Ray Tune experiment.
+
+Modules: ``specs`` (grid points -> trial specs and resources), ``trainable`` (one Tune
+trial), ``mlflow_status`` (driver-side MLflow bookkeeping), ``storage`` (the sweep record
+and where Tune keeps its state), ``driver`` (``run_sweep``); the command line is in ``orchestration.commands``.
+
+One Tune trial per grid point (``tune.grid_search`` over the expanded, validated
+experiments), each trial one MLflow run in the MLflow experiment named after the sweep,
+tagged ``sweep_id``, ``trial_id``, ``env``, ``method``, ``seed`` (and ``protocol``).
+
+Fault tolerance
+    Each trial runs the training loop of ``lle_service.orchestration.training`` inside a function
+    trainable and reports one Tune result per iteration; every
+    ``checkpoint.every_iterations`` iterations and after the last one it also reports a
+    checkpoint: RLlib's ``Algorithm.save_to_path`` (module, optimizers, counters, metrics;
+    the replay buffer only with ``checkpoint.store_buffer``) plus the loop state and the
+    trial's MLflow run id (``trial_state.json``). ``FailureConfig(max_failures)`` restarts
+    a failed trial from its last checkpoint; the restored trial re-opens the same MLflow run
+    and does not log again the env steps that run already holds (MLflow cannot delete
+    metric points), so each metric stays one strictly increasing series. A trial that
+    fails for good is marked FAILED in MLflow by the driver (``_MlflowStatus``).
+
+Resume
+    The Tune experiment lives in ``STORAGE/<sweep id>`` (sweep id = ``<name>-<date>-<time>``).
+    ``lle-service sweep FILE --resume`` restores the newest sweep of that name there with
+    ``Tuner.restore`` (a new ``Tuner`` would start over): finished trials stay finished,
+    unfinished and errored ones continue from their last checkpoint in their own MLflow
+    runs. Runs of trials interrupted by Ctrl-C are marked KILLED and RUNNING again on
+    resume; a driver killed outright leaves them RUNNING until the resume finishes them.
+"""

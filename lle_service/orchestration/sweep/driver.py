@@ -1,0 +1,189 @@
+"""``run_sweep``: start or resume a sweep as one Ray Tune experiment (see the package doc)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from lle_service.config import (
+    ConfigError,
+    Sweep,
+    sweep_axes,
+)
+from lle_service.orchestration.sweep.mlflow_status import status_callback
+from lle_service.orchestration.sweep.specs import (
+    specs_digest,
+    trial_dirname,
+    trial_experiment,
+    trial_name,
+    trial_resources,
+    trial_specs,
+)
+from lle_service.orchestration.sweep.storage import (
+    latest_sweep_id,
+    new_sweep_id,
+    read_sweep_record,
+    storage_root,
+    write_sweep_record,
+)
+from lle_service.orchestration.sweep.trainable import sweep_trainable
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class SweepResult:
+    sweep_id: str
+    experiment_path: str
+    tracking_uri: str
+    trials: list[dict[str, Any]]
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.trials) and all(t["status"] == "TERMINATED" for t in self.trials)
+
+
+def _absolute_tracking_uri(uri: str) -> str:
+    """A relative SQLite path made absolute: trials run in their own working folders."""
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not uri.startswith(prefix + "/"):
+        return prefix + str((Path.cwd() / uri[len(prefix):]).resolve())
+    return uri
+
+
+def run_sweep(
+    sweep: Sweep,
+    *,
+    resume: bool = False,
+    sweep_id: str | None = None,
+    tracking_uri: str | None = None,
+    ray_address: str | None = None,
+    storage: str | None = None,
+    say: Callable[[str], None] = print,
+) -> SweepResult:
+    """Run (or, with ``resume``, continue) a sweep with Ray Tune; see the module doc."""
+    from lle_service.orchestration.training import init_ray
+    from lle_service.tracking import ensure_experiment, redact_uri, resolve_tracking_uri
+
+    specs = trial_specs(sweep)  # validated (ConfigError) before Ray or MLflow start
+    digest = specs_digest(specs)
+    root = storage_root(storage)
+    base_tracking = sweep.base.get("tracking") or {}
+
+    if resume:
+        sweep_id = sweep_id or latest_sweep_id(root, sweep.name)
+        record = read_sweep_record(root, sweep_id) if sweep_id else None
+        if record is None:
+            raise ConfigError([f"--resume: no sweep '{sweep.name}' to resume under {root}"
+                               + (f" (sweep id {sweep_id})" if sweep_id else "")])
+        if record["digest"] != digest:
+            raise ConfigError([
+                f"--resume: the sweep file's trials differ from those of sweep {sweep_id} "
+                "(the grid or base changed); resume with the file it started from, or "
+                "start a new sweep without --resume"])
+        uri = _absolute_tracking_uri(tracking_uri or record["tracking_uri"])
+    else:
+        sweep_id = sweep_id or new_sweep_id(sweep.name)
+        uri = _absolute_tracking_uri(resolve_tracking_uri(tracking_uri, base_tracking.get("uri")))
+
+    init_ray(ray_address)
+    from mlflow.tracking import MlflowClient
+    from ray import tune
+
+    tracked = any(s["experiment"]["tracking"]["enabled"] for s in specs)
+    if tracked:  # created here, so a local store's artifacts land in *this* cwd
+        ensure_experiment(MlflowClient(tracking_uri=uri), sweep.name)
+    if not resume:
+        write_sweep_record(root, sweep_id, {
+            "sweep_id": sweep_id, "name": sweep.name, "digest": digest,
+            "tracking_uri": uri, "num_trials": len(specs),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    experiment_path = f"{root.rstrip('/')}/{sweep_id}"
+    say(f"sweep {sweep_id}: {len(specs)} trial(s), MLflow experiment '{sweep.name}' at "
+        f"{redact_uri(uri)}, Tune experiment {experiment_path}")
+
+    callback = status_callback(uri, sweep.name, sweep_id)
+    trainable = tune.with_resources(
+        sweep_trainable,
+        trial_resources(sweep.resources_per_trial.cpus, sweep.resources_per_trial.gpus))
+    if resume:
+        say(f"resuming sweep {sweep_id} (Tuner.restore): finished trials are kept, the "
+            "others continue from their last checkpoints")
+        # Callbacks are not part of the saved state; the rest (param space, resources,
+        # failure and checkpoint configs) is restored with the experiment.
+        tuner = tune.Tuner.restore(
+            experiment_path, trainable=trainable, resume_unfinished=True,
+            resume_errored=True, restart_errored=False,
+        )
+        _restore_callbacks(tuner, [callback])
+    else:
+        axes = sweep_axes(sweep)
+        # A grid_search per axis: Tune's product of them is exactly the expanded grid
+        # (specs), and its progress table gets one column per axis.
+        param_space = {path: tune.grid_search(values) for path, values in axes}
+        param_space["sweep"] = {
+            "sweep_id": sweep_id, "name": sweep.name, "tracking_uri": uri,
+            # JSON text: one line in Tune's per-trial config printout.
+            "base": json.dumps(sweep.base), "axes": [path for path, _ in axes],
+            "checkpoint_every": sweep.checkpoint.every_iterations,
+            "store_buffer": sweep.checkpoint.store_buffer,
+        }
+        tuner = tune.Tuner(
+            trainable,
+            param_space=param_space,
+            tune_config=tune.TuneConfig(
+                max_concurrent_trials=sweep.max_concurrent_trials,
+                trial_name_creator=trial_name,
+                trial_dirname_creator=trial_dirname,
+            ),
+            run_config=tune.RunConfig(
+                name=sweep_id,
+                storage_path=root,
+                failure_config=tune.FailureConfig(max_failures=sweep.max_failures),
+                checkpoint_config=tune.CheckpointConfig(
+                    num_to_keep=sweep.checkpoint.num_to_keep),
+                callbacks=[callback],
+                verbose=1,  # the status table; no per-trial config/result dumps
+            ),
+        )
+    grid = tuner.fit()
+
+    trials = []
+    for result in grid:
+        metrics = result.metrics or {}
+        label = trial_experiment(result.config)[0] if result.config else None
+        trial_id = metrics.get("trial_id")
+        status = callback.statuses.get(trial_id) or ("ERROR" if result.error else "TERMINATED")
+        trials.append({
+            "trial": label, "trial_id": trial_id, "status": status,
+            "mlflow_run_id": metrics.get("mlflow_run_id"),
+            "env_steps": metrics.get("timesteps_total"),
+            "train_return": _finite(metrics.get("episode_reward_mean")),
+            "eval_return": _finite(metrics.get("eval_return")),
+            "error": str(result.error).splitlines()[0][:300] if result.error else None,
+        })
+    return SweepResult(sweep_id=sweep_id, experiment_path=experiment_path,
+                       tracking_uri=redact_uri(uri), trials=trials)
+
+
+def _finite(value: Any) -> float | None:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return round(value, 2) if math.isfinite(value) else None
+
+
+def _restore_callbacks(tuner: Any, callbacks: list[Any]) -> None:
+    """``Tuner.restore`` keeps the saved RunConfig, whose callbacks are not restored
+    (they are dropped on save); put ours back."""
+    internal = getattr(tuner, "_local_tuner", None)
+    run_config = getattr(internal, "_run_config", None) if internal else None
+    if run_config is None:
+        raise RuntimeError("cannot re-attach sweep callbacks to the restored Tuner")
+    run_config.callbacks = list(callbacks)

@@ -1,0 +1,107 @@
+"""Driver-side MLflow bookkeeping of a sweep (FAILED, retries, KILLED), as a Tune callback."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Callable
+
+logger = logging.getLogger(__name__)
+
+_RUNNING_STATUSES = ("RUNNING", "SCHEDULED")
+
+
+def _last_error_line(trial: Any) -> str | None:
+    """The last line of Tune's error file of a trial (the exception), if readable."""
+    try:
+        lines = [ln for ln in Path(trial.error_file).read_text().splitlines() if ln.strip()]
+        return lines[-1][:5000] if lines else None
+    except (OSError, TypeError):
+        return None
+
+
+def status_callback(tracking_uri: str, experiment: str, sweep_id: str) -> Any:
+    """A ``tune.Callback`` doing ``_MlflowStatus``'s bookkeeping (built here so that
+    importing this module does not import Ray Tune)."""
+    from ray.tune import Callback
+
+    klass = type("MlflowStatusCallback", (_MlflowStatus, Callback), {})
+    return klass(tracking_uri, experiment, sweep_id)
+
+
+class _MlflowStatus:
+    """Driver-side MLflow bookkeeping Tune knows and a trial cannot: a trial failing with
+    no retries left (FAILED), retries (tag), and an interrupted sweep (KILLED)."""
+
+    def __init__(self, tracking_uri: str, experiment: str, sweep_id: str):
+        self.tracking_uri = tracking_uri
+        self.experiment = experiment
+        self.sweep_id = sweep_id
+        self.statuses: dict[str, str] = {}
+
+    def _runs(self, trial: Any) -> list[Any]:
+        from mlflow.tracking import MlflowClient
+
+        client = MlflowClient(tracking_uri=self.tracking_uri)
+        found = client.get_experiment_by_name(self.experiment)
+        if found is None:
+            return []
+        return client.search_runs(
+            [found.experiment_id],
+            filter_string=f"tags.sweep_id = '{self.sweep_id}' and "
+                          f"tags.trial_id = '{trial.trial_id}'")
+
+    def _safely(self, what: str, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception as err:  # noqa: BLE001 - bookkeeping must not stop the sweep
+            logger.warning("MLflow bookkeeping (%s) failed: %s", what, err)
+
+    def on_trial_recover(self, iteration, trials, trial, **info):
+        def tag():
+            from mlflow.tracking import MlflowClient
+
+            client = MlflowClient(tracking_uri=self.tracking_uri)
+            for run in self._runs(trial):
+                client.set_tag(run.info.run_id, "tune.num_failures", str(trial.num_failures))
+        self._safely("recover", tag)
+
+    def on_trial_error(self, iteration, trials, trial, **info):
+        def fail():
+            from mlflow.tracking import MlflowClient
+
+            client = MlflowClient(tracking_uri=self.tracking_uri)
+            error = _last_error_line(trial)
+            for run in self._runs(trial):
+                client.set_tag(run.info.run_id, "tune.num_failures", str(trial.num_failures))
+                if error:
+                    client.set_tag(run.info.run_id, "error", error)
+                client.set_terminated(run.info.run_id, status="FAILED")
+        self.statuses[trial.trial_id] = "ERROR"
+        self._safely("error", fail)
+
+    def on_trial_complete(self, iteration, trials, trial, **info):
+        def finish():
+            from mlflow.tracking import MlflowClient
+
+            client = MlflowClient(tracking_uri=self.tracking_uri)
+            for run in self._runs(trial):
+                if run.info.status in _RUNNING_STATUSES:
+                    client.set_terminated(run.info.run_id, status="FINISHED")
+        self.statuses[trial.trial_id] = "TERMINATED"
+        self._safely("complete", finish)
+
+    def on_experiment_end(self, trials, **info):
+        def kill():
+            from mlflow.tracking import MlflowClient
+
+            client = MlflowClient(tracking_uri=self.tracking_uri)
+            for trial in trials:
+                if trial.status in ("TERMINATED", "ERROR"):
+                    continue
+                for run in self._runs(trial):
+                    if run.info.status in _RUNNING_STATUSES:
+                        client.set_terminated(run.info.run_id, status="KILLED")
+        for trial in trials:
+            self.statuses[trial.trial_id] = trial.status
+        self._safely("experiment end", kill)

@@ -1,0 +1,164 @@
+"""One Tune trial: train a grid point, restoring from its checkpoint, reporting to Tune."""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from lle_service.config import (
+    Experiment,
+)
+from lle_service.orchestration.sweep.specs import trial_experiment
+
+logger = logging.getLogger(__name__)
+
+#: Files a trial's Tune checkpoint holds next to RLlib's.
+TRIAL_STATE_FILE = "trial_state.json"
+
+
+def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Experiment,
+               run_id: str | None):
+    """The trial's MLflow run: the one its checkpoint names, else one already tagged with
+    this trial (a retry before the first checkpoint), else a new one."""
+    from mlflow.tracking import MlflowClient
+
+    from lle_service.orchestration.training import run_params, run_tags
+    from lle_service.tracking import RunTracker
+
+    if run_id is None:
+        client = MlflowClient(tracking_uri=tracking_uri)
+        found = client.get_experiment_by_name(experiment.tracking.experiment)
+        if found is not None:
+            runs = client.search_runs(
+                [found.experiment_id],
+                filter_string=f"tags.sweep_id = '{sweep_id}' and tags.trial_id = '{trial_id}'",
+                max_results=1,
+            )
+            run_id = runs[0].info.run_id if runs else None
+    if run_id is not None:
+        return RunTracker.attach(uri=tracking_uri, run_id=run_id)
+    return RunTracker(
+        uri=tracking_uri,
+        experiment=experiment.tracking.experiment,
+        run_name=experiment.run_name,
+        params=run_params(experiment),
+        tags={**run_tags(experiment, tracking_uri), "sweep_id": sweep_id, "trial_id": trial_id},
+        resolved_yaml=experiment.resolved_yaml(),
+    )
+
+
+def _tune_result(row: dict[str, float], loop: Any, run_id: str | None) -> dict[str, Any]:
+    """What Tune shows and stores per iteration: a summary (MLflow has every metric). The
+    keys are the progress table's columns: Tune shows ``episode_reward_mean`` as 'reward'
+    and ``timesteps_total`` as 'ts', then the first numeric keys."""
+    nan = float("nan")
+    result: dict[str, Any] = {
+        "episode_reward_mean": row.get("train/episode_return_mean", nan),
+        "timesteps_total": int(row["env_steps"]),
+        "eval_return": loop.state.eval_metrics.get("eval/episode_return_mean", nan),
+        "updates": int(row["updates"]),
+        "env_steps_per_s": round(float(row.get("perf/env_steps_per_s", 0.0)), 1),
+        "critic_loss": row.get("learner/critic_loss", nan),
+        "done_training": loop.done,
+    }
+    if run_id:
+        result["mlflow_run_id"] = run_id
+    return result
+
+
+def describe_error(err: BaseException) -> str:
+    """``Type: message`` of an error and the errors it wraps (RLlib re-raises env errors
+    as bare RuntimeErrors), innermost last, at most 5,000 characters."""
+    parts, seen = [], set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        text = str(err).strip()
+        parts.append(f"{type(err).__name__}: {text}" if text else type(err).__name__)
+        err = err.__cause__ or err.__context__
+    return " <- ".join(parts)[:5000]
+
+
+def sweep_trainable(config: dict[str, Any]) -> None:
+    """One trial: train the grid point of ``config``, restoring from the trial's
+    Tune checkpoint if there is one, and report results and checkpoints to Tune."""
+    import torch
+    from ray import tune
+
+    from lle_service.builder import build_algorithm_config, seed_everything
+    from lle_service.checkpoints import write_checkpoint_metadata
+    from lle_service.orchestration.training import LoopState, TrainingLoop
+    from lle_service.tracking import redact_uri
+
+    meta = config["sweep"]
+    _label, experiment = trial_experiment(config)
+    trial_id = tune.get_context().get_trial_id()
+    torch.set_num_threads(experiment.sac.torch_threads)
+    seed_everything(experiment.seed)
+    algo_config = build_algorithm_config(experiment)
+    algo_config.training(store_buffer_in_checkpoints=bool(meta["store_buffer"]))
+
+    checkpoint = tune.get_checkpoint()
+    algo = algo_config.build_algo()
+    tracker = None
+    try:
+        state, run_id, restores = LoopState(), None, 0
+        if checkpoint is not None:
+            with checkpoint.as_directory() as path:
+                saved = json.loads((Path(path) / TRIAL_STATE_FILE).read_text())
+                algo.restore_from_path(path)
+            state, run_id = LoopState.from_dict(saved["loop"]), saved["run_id"]
+            restores = int(saved.get("restores", 0)) + 1
+        if experiment.tracking.enabled:
+            tracker = _trial_run(meta["tracking_uri"], meta["sweep_id"], trial_id,
+                                 experiment, run_id)
+            run_id = tracker.run_id
+            tracker.set_tags({"tune.trial_name": tune.get_context().get_trial_name()})
+            if checkpoint is not None:
+                tracker.set_tags({"tune.num_restores": restores,
+                                  "tune.restored_from_env_steps": state.steps})
+        log_after = tracker.max_logged_step() if tracker else -1
+        loop = TrainingLoop(experiment, algo, tracker=tracker, state=state,
+                            log_after_step=log_after)
+        every = int(meta["checkpoint_every"])
+
+        def report(row: dict[str, float], with_checkpoint: bool) -> None:
+            result = _tune_result(row, loop, run_id)
+            if not with_checkpoint:
+                tune.report(result)
+                return
+            with tempfile.TemporaryDirectory(prefix="lle-ckpt-") as tmp:
+                algo.save_to_path(tmp)
+                write_checkpoint_metadata(
+                    Path(tmp), experiment, run_id=run_id,
+                    tracking_uri=redact_uri(meta["tracking_uri"]) if tracker else None)
+                (Path(tmp) / TRIAL_STATE_FILE).write_text(json.dumps(
+                    {"loop": loop.state.to_dict(), "run_id": run_id, "restores": restores,
+                     "trial_id": trial_id, "sweep_id": meta["sweep_id"]}, indent=2))
+                if loop.done and tracker and experiment.tracking.log_checkpoint:
+                    tracker.log_artifacts(tmp, "checkpoint")
+                tune.report(result, checkpoint=tune.Checkpoint.from_directory(tmp))
+
+        rows = 0
+        for row in loop.iterations():
+            rows += 1
+            report(row, loop.done or loop.state.iterations % every == 0)
+        if rows == 0:  # restored from the final checkpoint: nothing left to train
+            report({"env_steps": loop.state.steps, "updates": loop.state.updates,
+                    "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True)
+        if tracker:
+            tracker.set_tags({"final_env_steps": loop.state.steps})
+            tracker.set_status("FINISHED")
+    except BaseException as err:
+        # Not FAILED yet: Tune may retry the trial from its checkpoint. The driver marks
+        # the run FAILED once the trial has no retries left (_MlflowStatus).
+        if tracker:
+            try:
+                tracker.set_tags({"tune.last_error": describe_error(err)})
+            except Exception:  # noqa: BLE001 - the original error matters more
+                pass
+        raise
+    finally:
+        algo.stop()

@@ -1,0 +1,97 @@
+"""What every report section shares: the options, the included runs and the page."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from lle_service.report.data import (
+    RunRecord,
+    RunSource,
+)
+from lle_service.report.page import Page
+
+if TYPE_CHECKING:
+    pass
+
+PAGE_FILE = "index.html"
+#: The paper's ablation panels: (title, methods compared with sac_lle).
+ABLATIONS = (
+    ("(a) fusion ablation", ("concat", "mlp_fusion", "scalar_gate")),
+    ("(b) regularizer ablation", ("no_regularizer",)),
+)
+from lle_service.report.stats import DEFAULT_METRIC
+
+
+@dataclass(frozen=True)
+class ReportOptions:
+    source: RunSource
+    out: Path
+    tracking_uri: str | None = None
+    metric: str = DEFAULT_METRIC
+    grid_points: int = 100
+    normalization: str = "minmax"
+    bootstrap_reps: int = 2000
+    bootstrap_seed: int = 0
+    checkpoints: bool = True
+    checkpoint_seeds: int = 3
+    episodes: int = 2
+    log: bool = True
+
+
+@dataclass(frozen=True)
+class Entry:
+    """An included run and its variant label (method + swept values)."""
+
+    run: RunRecord
+    variant: str
+
+
+@dataclass(frozen=True)
+class FinalScore:
+    entry: Entry
+    budget: float
+    raw: float
+    normalized: float
+
+
+@dataclass
+class ReportResult:
+    out_dir: Path
+    page: Path
+    included: list[Entry]
+    excluded: list[tuple[RunRecord, str]]
+    report_run_id: str | None
+
+
+@dataclass
+class ReportContext:
+    options: ReportOptions
+    out: Path
+    page: Page
+    entries: list[Entry]
+    swept: dict[tuple[str, str], list[str]]
+    colours: dict[str, str]
+
+    @property
+    def envs(self) -> list[str]:
+        return sorted({e.run.env for e in self.entries})
+
+    def in_env(self, env: str) -> list[Entry]:
+        return sorted((e for e in self.entries if e.run.env == env),
+                      key=lambda e: (e.variant, e.run.seed))
+
+    def figure(self, name: str) -> Path:
+        return self.out / "figures" / name
+
+    def table(self, name: str) -> Path:
+        return self.out / "tables" / name
+
+
+def success_metric_for(metric: str) -> str | None:
+    """``train/episode_return_mean`` -> ``train/success_rate`` (None for a success metric)."""
+    prefix, sep, name = metric.rpartition("/")
+    if not sep or name == "success_rate":
+        return None
+    return f"{prefix}/success_rate"

@@ -1,0 +1,67 @@
+"""Which runs a report averages: finished runs with the metric, newest of each env,
+variant and seed; everything else is listed with its reason."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from lle_service.report.data import (
+    ReportError,
+    RunRecord,
+    exclusion_reason,
+)
+from lle_service.report.stats import (
+    group_by,
+    swept_params,
+    variant_label,
+)
+
+if TYPE_CHECKING:
+    pass
+
+# ---- selecting runs -------------------------------------------------------------------
+from lle_service.report.context import PAGE_FILE, Entry
+
+
+def swept_by_group(records: list[RunRecord]) -> dict[tuple[str, str], list[str]]:
+    """{(env, method): the params swept among its runs}."""
+    groups = group_by(records, lambda r: (r.env, r.method))
+    return {key: swept_params([r.params for r in runs]) for key, runs in groups.items()}
+
+
+def place_runs(
+    records: list[RunRecord], metric: str
+) -> tuple[list[Entry], list[tuple[RunRecord, str]], dict[tuple[str, str], list[str]]]:
+    """(included entries, excluded runs with reasons, swept params per (env, method)).
+    Of several finished runs with the same env, variant and seed, the newest is kept."""
+    excluded: list[tuple[RunRecord, str]] = []
+    candidates: list[RunRecord] = []
+    for record in records:
+        reason = exclusion_reason(record, metric)
+        if reason is None:
+            candidates.append(record)
+        else:
+            excluded.append((record, reason))
+    swept = swept_by_group(candidates)
+    newest: dict[tuple[str, str, int], Entry] = {}
+    for record in candidates:  # oldest first
+        values = {p: record.params.get(p, "-") for p in swept[(record.env, record.method)]}
+        entry = Entry(record, variant_label(record.method, values))
+        key = (record.env, entry.variant, record.seed)
+        if key in newest:
+            excluded.append((newest[key].run, f"superseded by newer run {record.run_id}"))
+        newest[key] = entry
+    return list(newest.values()), excluded, swept
+
+
+def prepare_out_dir(out: Path) -> Path:
+    """An empty folder at ``out``: a previous report there is replaced; any other non-empty
+    folder is refused."""
+    if out.exists() and any(out.iterdir()):
+        if not (out / PAGE_FILE).exists():
+            raise ReportError(f"{out} exists and is not a report folder; choose another --out")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
