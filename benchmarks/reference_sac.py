@@ -5,8 +5,9 @@ It builds the same RLModule class with the same model_config as the builder, the
 optimizers, the same ring buffer, and calls the same update functions
 (``rllib_models.sac_update.sac_update``, ``rllib_models.lle_update``) in the same protocol
 order (warm-up, then cycles of ``train_every`` env steps and ``gradient_steps`` updates, LLE
-updates every ``update_interval`` env steps), so what it computes cannot drift from the
-product; only the orchestration around it differs.
+updates on the same ``rllib_models.lle_schedule`` schedule: after every interval-th SAC update,
+or every interval env steps), so what it computes cannot drift from the product; only the
+orchestration around it differs.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from lle_service.config import Experiment
 from lle_service.config.methods import METHODS
 from lle_service.envs import make_env
 from rllib_models.lle_connector import AddLLENeighbourColumns
+from rllib_models.lle_schedule import LLESchedule
 from rllib_models.lle_update import lle_embedding_update, lle_reconstruction_step
 from rllib_models.replay_buffer import TransitionRingBuffer
 from rllib_models.sac_lle_module import SACLLERLModule
@@ -80,7 +82,10 @@ class ReferenceSAC:
                 window=self.lle["window"], w_solver=self.lle["w_solver"], lr_w=self.lle["lr_w"],
                 eps_w=self.lle["eps_w"], n_max_w=self.lle["n_max_w"],
                 closed_form_reg=self.lle["closed_form_reg"])
-            self.lle_updated_at = protocol.learning_starts
+            unit = self.lle["update_interval_unit"]
+            self.lle_schedule = LLESchedule(
+                interval=self.lle["update_interval"], unit=unit,
+                last=0 if unit == "updates" else protocol.learning_starts)
         self.buffer = TransitionRingBuffer(sac.buffer_size, self.module.obs_dim,
                                            self.module.action_dim, seed=experiment.seed)
         self.obs, _ = self.env.reset(seed=experiment.seed)
@@ -117,8 +122,9 @@ class ReferenceSAC:
         self.num_updates += 1
 
     def _lle_updates_due(self) -> None:
-        while self.buffer.num_added - self.lle_updated_at >= self.lle["update_interval"]:
-            self.lle_updated_at += self.lle["update_interval"]
+        due = self.lle_schedule.take_due(updates=self.num_updates,
+                                         env_steps=self.buffer.num_added)
+        for _ in range(due):
             sampled = self.buffer.sample(self.lle["batch_size"])
             neighbours, mask = self.buffer.neighbours(sampled.indices, self.lle["window"])
             weights, _ = self.lle_weights.solve_weights(sampled.obs, neighbours, mask)
@@ -139,7 +145,9 @@ class ReferenceSAC:
             self._step(action[0].numpy())
         for _ in range(protocol.gradient_steps):
             self._update(protocol.batch_size)
-        if self.lle:
+            if self.lle and self.lle_schedule.unit == "updates":
+                self._lle_updates_due()
+        if self.lle and self.lle_schedule.unit == "env_steps":
             self._lle_updates_due()
 
     def run(self, env_steps: int) -> Phase:

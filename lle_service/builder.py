@@ -103,6 +103,7 @@ def lle_settings_for(experiment: Experiment) -> dict[str, Any] | None:
         "w_solver": lle.w_solver, "closed_form_reg": lle.closed_form_reg,
         "batch_size": protocol.lle_batch_size,
         "update_interval": lle.update_interval or protocol.lle_batch_size,
+        "update_interval_unit": lle.update_interval_unit,
     }
 
 

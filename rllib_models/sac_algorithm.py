@@ -10,9 +10,12 @@ The protocol:
 
 * warm-up (once): ``learning_starts`` env steps with uniform-random actions, no updates;
 * then cycles: ``train_every`` env steps with the current policy, followed by
-  ``gradient_steps`` SAC updates of ``batch_size`` each, the LLE updates that fell due, and
-  a weight sync to remote env runners (a local one shares the learner's weights). The
-  default protocol is 1 step / 1 update; the robosuite protocol 2,500 / 1,000.
+  ``gradient_steps`` SAC updates of ``batch_size`` each, the LLE updates that fell due
+  (``rllib_models.lle_schedule``: counted in SAC updates, an LLE update runs right after
+  every interval-th one, splitting the cycle's learner call there; or counted in env steps,
+  after the cycle's updates), and a weight sync to remote env runners (a local one shares
+  the learner's weights). The default protocol is 1 step / 1 update; the robosuite protocol
+  2,500 / 1,000.
 
 One ``training_step`` call runs ``cycles_per_training_step`` cycles and reduces the metrics
 once (the builder sets one iteration's worth).
@@ -50,6 +53,7 @@ from rllib_models.lle_connector import (
     LLE_NEIGHBOUR_OBS,
     AddLLENeighbourColumns,
 )
+from rllib_models.lle_schedule import LLESchedule
 from rllib_models.replay_buffer import TransitionRingBuffer
 from rllib_models.sac_learner import BackboneSACLearner
 from rllib_models.sac_lle_learner import SACLLELearner
@@ -89,7 +93,8 @@ class BackboneSACConfig(SACConfig):
         # Protocol cycles per training_step() call (see BackboneSAC.training_step).
         self.cycles_per_training_step = 1
         # SAC-LLE settings (None = plain SAC): window, lr_w, lr_z, eps_w, eps_z, n_max_w,
-        # n_max_z, lambda_rec, w_solver, closed_form_reg, batch_size, update_interval.
+        # n_max_z, lambda_rec, w_solver, closed_form_reg, batch_size, update_interval,
+        # update_interval_unit.
         self.lle: dict[str, Any] | None = None
         # Weight of an auxiliary-loss baseline's loss in the critic loss (if the module
         # has one, see rllib_models.aux_losses).
@@ -200,7 +205,7 @@ class BackboneSAC(SAC):
             seed=config.seed,
         )
         self._num_updates = 0
-        self._lle_updated_at = config.num_steps_sampled_before_learning_starts
+        self._lle_schedule = self._new_lle_schedule() if config.lle else None
         # True after a restore without the buffer: the warm-up refill acts with the policy.
         self._refill_with_policy = False
         self._weights_shared = self._share_weights_with_local_env_runner()
@@ -230,6 +235,13 @@ class BackboneSAC(SAC):
         for name, param in env_module.named_parameters():
             param.data = learner_params[name].data
         return True
+
+    def _new_lle_schedule(self) -> LLESchedule:
+        """Counting starts at update 0, or after the random warm-up's env steps."""
+        lle = self.config.lle
+        unit = lle.get("update_interval_unit", "updates")
+        start = 0 if unit == "updates" else self.config.num_steps_sampled_before_learning_starts
+        return LLESchedule(interval=lle["update_interval"], unit=unit, last=start)
 
     def _spaces(self):
         if self.env_runner is not None:
@@ -312,17 +324,26 @@ class BackboneSAC(SAC):
             t0 = time.perf_counter()
             self._sample(config.train_every, random_actions=False)
             t1 = time.perf_counter()
-            batch = self._train_batch(config.gradient_steps * config.train_batch_size_per_learner)
-            self.learner_group.update(
-                batch=batch,
-                minibatch_size=config.train_batch_size_per_learner,
-                num_epochs=1,
-                shuffle_batch_per_epoch=False,
-                timesteps={NUM_ENV_STEPS_SAMPLED_LIFETIME: self.replay.num_added},
-                _no_metrics_reduce=True,
-            )
-            self._num_updates += config.gradient_steps
-            if config.lle:
+            remaining = config.gradient_steps
+            while remaining > 0:
+                # Counted in SAC updates, an LLE update falls due after a given update: the
+                # cycle's updates are split there (one learner call per piece).
+                until = self._lle_schedule.updates_until_due(self._num_updates) \
+                    if self._lle_schedule else None
+                n = remaining if until is None else min(remaining, until)
+                self.learner_group.update(
+                    batch=self._train_batch(n * config.train_batch_size_per_learner),
+                    minibatch_size=config.train_batch_size_per_learner,
+                    num_epochs=1,
+                    shuffle_batch_per_epoch=False,
+                    timesteps={NUM_ENV_STEPS_SAMPLED_LIFETIME: self.replay.num_added},
+                    _no_metrics_reduce=True,
+                )
+                self._num_updates += n
+                remaining -= n
+                if self._lle_schedule and self._lle_schedule.unit == "updates":
+                    self._lle_updates_due()
+            if self._lle_schedule and self._lle_schedule.unit == "env_steps":
                 self._lle_updates_due()
             if not self._weights_shared:
                 self.env_runner_group.sync_weights(
@@ -335,12 +356,13 @@ class BackboneSAC(SAC):
         self._collect_metrics(learner_updated=True)
 
     def _lle_updates_due(self) -> None:
-        """Algorithm 1: an LLE_Update every ``update_interval`` env steps, each on a fresh
-        minibatch of ``batch_size`` states with their temporal neighbours."""
+        """Algorithm 1: the LLE_Updates due (every ``update_interval`` SAC updates or env
+        steps, ``rllib_models.lle_schedule``), each on a fresh minibatch of ``batch_size``
+        states with their temporal neighbours."""
         lle = self.config.lle
-        steps = self.replay.num_added
-        while steps - self._lle_updated_at >= lle["update_interval"]:
-            self._lle_updated_at += lle["update_interval"]
+        due = self._lle_schedule.take_due(updates=self._num_updates,
+                                          env_steps=self.replay.num_added)
+        for _ in range(due):
             sampled = self.replay.sample(lle["batch_size"])
             neighbour_obs, mask = self.replay.neighbours(sampled.indices, lle["window"])
             batch = {Columns.OBS: sampled.obs, LLE_NEIGHBOUR_OBS: neighbour_obs,
@@ -357,7 +379,8 @@ class BackboneSAC(SAC):
     def get_state(self, *args, **kwargs) -> dict:
         state = super().get_state(*args, **kwargs)
         state["num_sac_updates"] = self._num_updates
-        state["lle_updated_at"] = self._lle_updated_at
+        if self._lle_schedule:
+            state["lle_updated_at"] = self._lle_schedule.last
         if self.config.get("store_buffer_in_checkpoints"):
             state["transition_buffer"] = self.replay.get_state()
         return state
@@ -365,13 +388,19 @@ class BackboneSAC(SAC):
     def set_state(self, state: dict) -> None:
         super().set_state(state)
         self._num_updates = state.get("num_sac_updates", self._num_updates)
+        schedule = self._lle_schedule
         if "transition_buffer" in state:
             self.replay.set_state(state["transition_buffer"])
-            self._lle_updated_at = state.get("lle_updated_at", self._lle_updated_at)
+            if schedule:
+                schedule.last = state.get("lle_updated_at", schedule.last)
         elif "num_sac_updates" in state:
             # A checkpoint without the buffer (store_buffer_in_checkpoints=False): the
             # buffer starts empty and is refilled with `learning_starts` env steps of the
             # restored policy (not uniform-random actions: the policy is trained), then
             # updates resume. The LLE schedule counts the new buffer's steps, as at setup.
             self._refill_with_policy = True
-            self._lle_updated_at = self.config.num_steps_sampled_before_learning_starts
+            if schedule and schedule.unit == "updates":
+                # The update count is restored, so the schedule continues where it was.
+                schedule.last = state.get("lle_updated_at", schedule.last)
+            elif schedule:
+                schedule.last = self.config.num_steps_sampled_before_learning_starts

@@ -7,7 +7,8 @@
 * ``lle_update``: the full LLE_Update (Algorithm 2) on a fresh batch of ``lle_batch_size``
   states with their temporal neighbours: W by the LLE learner connector (eq. 1), then the z
   loop on L_z + lambda_rec * L_rec (eqs. 2-3) with early stopping. The algorithm calls it
-  every ``lle_update_interval`` env steps through ``LearnerGroup.foreach_learner``.
+  on ``rllib_models.lle_schedule``'s schedule (every ``update_interval`` SAC updates or env
+  steps) through ``LearnerGroup.foreach_learner``.
 """
 
 from __future__ import annotations

@@ -250,7 +250,15 @@ class LLESettings(StrictModel):
         1e-3, description="Gram regulariser of the closed form, times trace(C)."
     )
     update_interval: PositiveInt | None = Field(
-        None, description="Env steps between LLE updates; null = lle_batch_size."
+        None, description="LLE_Update every this many update_interval_unit (Algorithm 1's "
+        "lle_update_interval); null = protocol.lle_batch_size of that unit."
+    )
+    update_interval_unit: Literal["updates", "env_steps"] = Field(
+        "updates", description="What update_interval counts: 'updates' = SAC minibatch "
+        "updates (the paper's Algorithm 1: 'training iteration mod lle_update_interval'; an "
+        "LLE update runs right after every interval-th SAC update), 'env_steps' = environment "
+        "steps (checked after each protocol cycle's updates). Under the robosuite protocol "
+        "they give 0.98 vs 2.44 LLE updates per 1,000 SAC updates (DESIGN.md §4)."
     )
     token_size: PositiveInt = Field(
         1, description="Features per attention token (1 = the paper's scalar tokens)."
