@@ -36,6 +36,8 @@ __all__ = [
     "reconstruction_loss",
     "solve_weights_closed_form",
     "solve_weights_gradient_descent",
+    "stable_weight_step",
+    "sum_zero_projector",
     "temporal_window",
     "valid_neighbour_mask",
     "weighted_neighbour_sum",
@@ -163,13 +165,15 @@ class SolveInfo:
     losses are L_W, eq. 1, summed over states, computed in float64); initial_loss: the
     first evaluated loss (before any step); stop_reason: "patience" (loss decrease < eps
     `patience` times in a row), "max_steps", or "nonfinite" (loss was NaN/inf: stopped
-    without stepping on it).
+    without stepping on it); capped_fraction: the W solver's share of rows (with a
+    neighbourhood) whose step the stability cap decided instead of lr_W.
     """
 
     iterations: int
     loss: float
     initial_loss: float = math.nan
     stop_reason: str = "max_steps"
+    capped_fraction: float = 0.0
 
 
 def minimize_with_early_stopping(
@@ -219,6 +223,29 @@ def minimize_with_early_stopping(
     return SolveInfo(steps, loss, first, "max_steps")
 
 
+def sum_zero_projector(valid: Tensor) -> Tensor:
+    """P = I - 1 1^T / K_valid on each row's valid block, 0 elsewhere: valid [B, K] bool ->
+    [B, K, K] float64. P projects onto {sum_j v_j = 0}, the directions W may move in."""
+    vf = valid.double()
+    k_valid = vf.sum(dim=-1).clamp_min(1.0)
+    return torch.diag_embed(vf) - vf[:, :, None] * vf[:, None, :] / k_valid[:, None, None]
+
+
+def stable_weight_step(gram: Tensor, valid: Tensor) -> Tensor:
+    """The largest monotone-descent step of projected GD on w^T C w per row: gram [B, K, K]
+    float64, valid [B, K] -> [B] = 0.5 / lambda_max(P C P) (inf where P C P = 0).
+
+    On the sum-to-one set the objective is a quadratic with Hessian 2 P C P, so GD at step s
+    contracts iff s < 1 / lambda_max and 0.5 / lambda_max is the classic 1/L step (L = 2
+    lambda_max): every step then decreases L_W. Exact eigenvalues (K x K, batched
+    ``eigvalsh``), not a norm bound, so the cap binds only where it must.
+    """
+    proj = sum_zero_projector(valid)
+    lam = torch.linalg.eigvalsh(proj @ gram @ proj)[..., -1].clamp_min(0.0)
+    return torch.where(lam > 0, 0.5 / lam.clamp_min(torch.finfo(lam.dtype).tiny),
+                       torch.full_like(lam, math.inf))
+
+
 def solve_weights_gradient_descent(
     x: Tensor,
     neighbours: Tensor,
@@ -228,6 +255,7 @@ def solve_weights_gradient_descent(
     eps: float = 1e-15,
     max_steps: int = 100,
     patience: int = 5,
+    normalize: bool = True,
     safeguard: bool = True,
     initial_loss: float | None = None,
 ) -> tuple[Tensor, SolveInfo]:
@@ -237,41 +265,50 @@ def solve_weights_gradient_descent(
     one over valid neighbours, masked entries 0, rows without a valid neighbour all 0) and a
     :class:`SolveInfo` whose losses are L_W (eq. 1, summed over states).
 
-    W starts at 1/K_valid; each step is a gradient step on L_W at ``lr`` followed by the
-    projection :func:`project_sum_to_one`; early stopping as
-    :func:`minimize_with_early_stopping` (loss decrease < ``eps`` ``patience`` times in a row,
-    or ``max_steps``). The whole batch shares one loss and one stopping decision, as in
-    Algorithm 2. Because L_W is a sum over states, each row's gradient is independent of B.
+    W starts at 1/K_valid; each step is a gradient step at ``lr`` followed by the projection
+    :func:`project_sum_to_one`; early stopping as :func:`minimize_with_early_stopping` on L_W
+    (loss decrease < ``eps`` ``patience`` times in a row, or ``max_steps``). The whole batch
+    shares one loss and one stopping decision, as in Algorithm 2.
 
     Implementation: on the sum-to-one set L_W = sum_i w_i^T C_i w_i with the local Gram C_i
     (:func:`_local_gram`), and the projected gradient of the literal eq. 1 equals the projected
-    2 C_i w_i. The iteration therefore runs on [B, K, K] tensors (O(B K^2) per step, no
-    autograd graph) in float64, which keeps the quadratic form free of cancellation; W is cast
-    back to x's dtype at the end.
+    2 C_i w_i. The iteration runs on [B, K, K] tensors (O(B K^2) per step, no autograd graph)
+    in float64; W is cast back to x's dtype at the end.
 
-    ``safeguard`` (a deviation, on by default): on the sum-zero subspace the problem is the
-    quadratic with Hessian 2 P C P. GD at a fixed lr oscillates once lr > 0.5 / lambda_max and
-    diverges to inf / NaN once lr >= 1 / lambda_max, which happens for unscaled observations
-    (raw velocities, random data). Each row's step is capped at 0.5 / ||P C P||_F
-    (<= 0.5 / lambda_max), which makes every step a monotone decrease. Where the paper's lr is
-    below the cap (close temporal neighbours: the usual case) nothing changes. Without the
-    safeguard, a row whose final L_W is worse than at its start (it diverged) falls back to
-    the start 1/K_valid, so the weights stay finite and sum to one either way.
+    ``normalize`` (the default; issue 13): each neighbourhood's differences x_j - x_i are
+    divided by their RMS length, i.e. the step uses C_i / (trace(C_i) / K_valid). W is
+    invariant to that scale, and lr_W becomes a step on scale-free data: without it, lr_W
+    meets the raw Gram of unscaled observations, where measured on random-action replay data
+    of Lift, BlockCatchUnderarm and HalfCheetah the paper's 1e-2 diverges on every row
+    (``benchmarks/lle_solver.py``, docs/sac_lle.md). Normalised, lambda_max(P C P) <= K_valid,
+    so lr_W <= 0.5 / K_valid (0.125 at the paper's window 5) is never capped and lr_W decides
+    the computation. ``normalize=False`` is the paper's literal step on the raw Gram.
+
+    ``safeguard`` (on by default): each row's step is min(lr_W, :func:`stable_weight_step`),
+    which makes every step a monotone decrease; the share of rows where the cap decided is
+    ``SolveInfo.capped_fraction``. Without it (or with it, for a non-finite row) a row whose
+    final L_W is worse than at its start (it diverged) falls back to the start 1/K_valid, so
+    the weights stay finite and sum to one either way.
     """
     with torch.no_grad():
         gram, valid = _local_gram(x, neighbours, mask)  # float64
         vf = valid.double()
         k_valid = vf.sum(dim=-1, keepdim=True).clamp_min(1.0)
+        has_neighbour = valid.any(dim=-1)
         w = vf / k_valid  # 1/K_valid; all-masked rows 0
-        if safeguard:
-            # P = I - 1 1^T / K_valid on the valid block (0 elsewhere): projects onto sum-zero.
-            eye = torch.diag_embed(vf)
-            proj = eye - vf[:, :, None] * vf[:, None, :] / k_valid[:, :, None]
-            fro = torch.linalg.matrix_norm(proj @ gram @ proj)  # [B]
-            cap = 0.5 / fro.clamp_min(torch.finfo(torch.float64).tiny)
-            step = cap.clamp(max=lr)[:, None]  # fro = 0: zero gradient, the step is moot
+        if normalize:
+            trace = gram.diagonal(dim1=1, dim2=2).sum(-1, keepdim=True)  # [B, 1]
+            scale = torch.where(trace > 0, trace / k_valid, torch.ones_like(trace))
         else:
-            step = torch.full_like(k_valid, lr)
+            scale = torch.ones_like(k_valid)
+        step = torch.full_like(k_valid, lr)  # on the (normalised) Gram C / scale
+        capped_fraction = 0.0
+        if safeguard:
+            stable = stable_weight_step(gram / scale[:, :, None], valid)[:, None]
+            capped = (stable < lr) & has_neighbour[:, None]
+            capped_fraction = float(capped.sum()) / max(int(has_neighbour.sum()), 1)
+            step = torch.minimum(step, stable)
+        raw_step = step / scale  # the same step expressed on the raw Gram's gradient
 
         state: dict[str, Tensor] = {}
 
@@ -281,12 +318,13 @@ def solve_weights_gradient_descent(
             return (w * cw).sum()  # sum_i w_i^T C_i w_i = L_W under the constraint
 
         def step_fn(_: Tensor) -> None:
-            w.copy_(project_sum_to_one(w - step * (2.0 * state["cw"]), valid))
+            w.copy_(project_sum_to_one(w - raw_step * (2.0 * state["cw"]), valid))
 
         info = minimize_with_early_stopping(
             loss_fn, step_fn, eps=eps, max_steps=max_steps, patience=patience,
             initial_loss=initial_loss,
         )
+        info.capped_fraction = capped_fraction
         # Per-row safety net: GD must never end worse than its 1/K_valid start. Only a
         # diverged row (safeguard=False with too large an lr) trips it; it gets the start.
         w0 = vf / k_valid

@@ -28,6 +28,7 @@ from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.core.columns import Columns
 
 from rllib_models.lle import (
+    lle_weight_loss,
     solve_weights_closed_form,
     solve_weights_gradient_descent,
     temporal_window,
@@ -36,7 +37,8 @@ from rllib_models.lle import (
 LLE_NEIGHBOUR_OBS = "lle_neighbour_obs"
 LLE_NEIGHBOUR_MASK = "lle_neighbour_mask"
 LLE_WEIGHTS = "lle_weights"
-#: shared_data key under which the piece reports its W solve (loss, iterations, seconds).
+#: shared_data key under which the piece reports its W solve (loss_w, loss_w_closed_form,
+#: w_gap, w_capped_fraction, w_iterations, w_seconds).
 LLE_WEIGHT_INFO = "lle_weight_info"
 
 
@@ -88,22 +90,33 @@ class AddLLENeighbourColumns(ConnectorV2):
     def solve_weights(
         self, obs: np.ndarray, neighbours: np.ndarray, mask: np.ndarray
     ) -> tuple[np.ndarray, dict[str, float]]:
-        """W [B, w-1] for obs [B, D], neighbours [B, w-1, D], mask [B, w-1]."""
+        """W [B, w-1] for obs [B, D], neighbours [B, w-1, D], mask [B, w-1], and what the
+        solve did: L_W (eq. 1, summed over states, float64), the closed form's L_W on the
+        same batch, ``w_gap`` = L_W / L_W(closed form) - 1 (0: as good as the closed form;
+        slightly negative is possible, the closed form is regularised), the share of rows
+        whose GD step the stability cap decided, iterations and seconds."""
         t0 = time.perf_counter()
         x, x_n, m = (torch.as_tensor(a) for a in (obs, neighbours, mask))
+        w_closed = solve_weights_closed_form(x, x_n, m, reg=self.closed_form_reg)
         if self.w_solver == "closed_form":
-            w = solve_weights_closed_form(x, x_n, m, reg=self.closed_form_reg)
-            iterations = 0
+            w, iterations, capped = w_closed, 0, 0.0
         else:
             w, solve_info = solve_weights_gradient_descent(
                 x, x_n, m, lr=self.lr_w, eps=self.eps_w, max_steps=self.n_max_w
             )
-            iterations = solve_info.iterations
-        residual = x - (w.unsqueeze(-1) * x_n).sum(1)
+            iterations, capped = solve_info.iterations, solve_info.capped_fraction
+        seconds = time.perf_counter() - t0  # the closed form for the gap costs ~1 ms
+        x64, x_n64 = x.double(), x_n.double()  # float64: no cancellation when |x| >> |dx|
+        loss_w = float(lle_weight_loss(x64, x_n64, w.double(), m))
+        loss_cf = loss_w if w is w_closed else float(
+            lle_weight_loss(x64, x_n64, w_closed.double(), m))
         info = {
-            "loss_w": float(residual.pow(2).sum()),
+            "loss_w": loss_w,
+            "loss_w_closed_form": loss_cf,
+            "w_gap": loss_w / loss_cf - 1.0 if loss_cf > 0 else 0.0,
+            "w_capped_fraction": capped,
             "w_iterations": float(iterations),
-            "w_seconds": time.perf_counter() - t0,
+            "w_seconds": seconds,
         }
         return w.numpy().astype(np.float32), info
 
@@ -139,11 +152,18 @@ class AddLLENeighbourColumns(ConnectorV2):
                 weights, info = self.solve_weights(obs, neighbours, mask)
                 self.add_n_batch_items(batch, LLE_WEIGHTS, weights, n, sa_episode)
                 if shared_data is not None:  # one report over all episodes
-                    total = shared_data.setdefault(
-                        LLE_WEIGHT_INFO, {"loss_w": 0.0, "w_iterations": 0.0, "w_seconds": 0.0})
-                    total["loss_w"] += info["loss_w"]
-                    total["w_seconds"] += info["w_seconds"]
+                    total = shared_data.setdefault(LLE_WEIGHT_INFO, {
+                        "loss_w": 0.0, "loss_w_closed_form": 0.0, "w_iterations": 0.0,
+                        "w_seconds": 0.0, "w_capped_rows": 0.0, "w_rows": 0.0})
+                    rows = float(mask.any(-1).sum())
+                    for key in ("loss_w", "loss_w_closed_form", "w_seconds"):
+                        total[key] += info[key]
                     total["w_iterations"] = max(total["w_iterations"], info["w_iterations"])
+                    total["w_capped_rows"] += info["w_capped_fraction"] * rows
+                    total["w_rows"] += rows
+                    cf = total["loss_w_closed_form"]
+                    total["w_gap"] = total["loss_w"] / cf - 1.0 if cf > 0 else 0.0
+                    total["w_capped_fraction"] = total["w_capped_rows"] / max(total["w_rows"], 1.0)
 
     def _complete_module_batch(self, columns: dict, shared_data: dict | None) -> None:
         obs = np.asarray(columns[Columns.OBS], np.float32)

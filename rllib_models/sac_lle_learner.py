@@ -105,10 +105,11 @@ class SACLLELearner(BackboneSACLearner):
             max_steps=config.lle["n_max_z"],
         )
         w_info = shared.get(LLE_WEIGHT_INFO, {})
+        nan = float("nan")
         result = {
-            "loss_w": w_info.get("loss_w", float("nan")),
-            "w_iterations": w_info.get("w_iterations", float("nan")),
-            "w_seconds": w_info.get("w_seconds", float("nan")),
+            **{key: w_info.get(key, nan) for key in (
+                "loss_w", "loss_w_closed_form", "w_gap", "w_capped_fraction", "w_iterations",
+                "w_seconds")},
             **z_result,
             "seconds": time.perf_counter() - t0,
         }

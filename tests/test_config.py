@@ -44,7 +44,7 @@ def test_minimal_experiment_fills_defaults_from_default_preset():
     for key, value in PROTOCOL_PRESETS["default"].items():
         assert getattr(exp.protocol, key) == value
     assert exp.sac.gamma == 0.99 and exp.sac.tau == 0.005
-    assert exp.lle.window == 5 and exp.lle.w_solver == "gradient_descent"
+    assert exp.lle.window == 5 and exp.lle.w_solver == "closed_form"
 
 
 def test_round_trip_through_resolved_yaml_is_identical():

@@ -52,6 +52,16 @@ def _in_affine_hull(b: int, k: int, d: int, seed: int = 0):
     return x, nb, torch.ones(b, k, dtype=torch.bool), w_true
 
 
+def _random_walk_neighbourhoods(n: int, d: int, seed: int = 0):
+    """x_t and its window-5 temporal neighbours x_{t-2}, x_{t-1}, x_{t+1}, x_{t+2} on a
+    Gaussian random walk: close, nearly collinear neighbours (ill-conditioned Gram matrices,
+    as on replay data)."""
+    walk = torch.randn(n, d, generator=_gen(seed), dtype=torch.float64).cumsum(0)
+    t = torch.arange(2, n - 2)
+    nb = torch.stack([walk[t - 2], walk[t - 1], walk[t + 1], walk[t + 2]], dim=1)
+    return walk[t].float(), nb.float(), torch.ones(len(t), 4, dtype=torch.bool)
+
+
 def _assert_valid_weights(w: torch.Tensor, mask: torch.Tensor, atol: float = 1e-5) -> None:
     assert torch.isfinite(w).all()
     assert (w[~mask] == 0).all(), "masked entries must be exactly 0"
@@ -179,23 +189,25 @@ def test_gradient_descent_matches_closed_form_on_random_neighbourhoods():
 
 
 def test_gradient_descent_at_the_papers_lr_converges_when_the_lr_is_stable():
-    """Without the safeguard, at the paper's lr = 1e-2, on neighbourhoods where lr is below
-    0.5 / lambda_max (scale 0.3, D = 60): plain projected GD (Algorithm 2) reaches the exact
-    minimiser. 3e-4 is float32 GD after 1000 steps at this (slower) rate."""
+    """The paper's literal step (raw Gram, no cap), at lr = 1e-2, on neighbourhoods where lr is
+    below 0.5 / lambda_max (scale 0.3, D = 60): plain projected GD (Algorithm 2) reaches the
+    exact minimiser. 3e-4 is float32 GD after 1000 steps at this (slower) rate."""
     x, nb, m = _random_neighbourhoods(256, 4, 60, seed=3, scale=0.3)
     w_cf = solve_weights_closed_form(x, nb, m, reg=1e-9)
     w_gd, info = solve_weights_gradient_descent(
-        x, nb, m, lr=1e-2, eps=0.0, max_steps=1000, safeguard=False)
+        x, nb, m, lr=1e-2, eps=0.0, max_steps=1000, normalize=False, safeguard=False)
     assert info.stop_reason == "max_steps"
     torch.testing.assert_close(w_gd, w_cf, atol=3e-4, rtol=0)
-    w_safe, _ = solve_weights_gradient_descent(x, nb, m, lr=1e-2, eps=0.0, max_steps=1000)
-    torch.testing.assert_close(w_safe, w_gd, atol=1e-6, rtol=0)  # safeguard inactive here
+    w_safe, info_safe = solve_weights_gradient_descent(
+        x, nb, m, lr=1e-2, eps=0.0, max_steps=1000, normalize=False)
+    torch.testing.assert_close(w_safe, w_gd, atol=1e-6, rtol=0)  # the cap is inactive here
+    assert info_safe.capped_fraction == 0.0
 
 
 def test_safeguard_prevents_divergence_at_a_large_lr():
     x, nb, m = _random_neighbourhoods(64, 4, 60, seed=4, scale=10.0)  # lambda ~ 6000
     w_plain, info_plain = solve_weights_gradient_descent(
-        x, nb, m, lr=1e-2, eps=0.0, max_steps=100, safeguard=False)
+        x, nb, m, lr=1e-2, eps=0.0, max_steps=100, normalize=False, safeguard=False)
     # the paper's fixed step diverges here: the loss blows up (or stops on non-finite)
     assert info_plain.stop_reason == "nonfinite" or info_plain.loss > info_plain.initial_loss
     _assert_valid_weights(w_plain, m)  # ... but never returns non-finite weights
@@ -203,6 +215,73 @@ def test_safeguard_prevents_divergence_at_a_large_lr():
     assert info_safe.loss < info_safe.initial_loss
     assert lle_weight_loss(x, nb, w_safe, m) < lle_weight_loss(x, nb, torch.full_like(w_safe, 0.25), m)
     _assert_valid_weights(w_safe, m)
+
+
+def test_stable_step_is_half_the_inverse_largest_eigenvalue_of_the_projected_gram():
+    """Against numpy's eigvalsh of P C P written out per row (P = I - 1 1^T / K_valid)."""
+    import numpy as np
+
+    from rllib_models.lle import _local_gram, stable_weight_step
+
+    x, nb, m = _random_neighbourhoods(40, 4, 7, seed=20, scale=3.0)
+    m[:5, 3] = False  # K_valid = 3 rows
+    gram, valid = _local_gram(x, nb, m)
+    got = stable_weight_step(gram, valid).numpy()
+    for i in range(40):
+        idx = np.flatnonzero(valid[i].numpy())
+        c = gram[i].numpy()[np.ix_(idx, idx)]
+        p = np.eye(len(idx)) - 1.0 / len(idx)
+        assert got[i] == pytest.approx(0.5 / np.linalg.eigvalsh(p @ c @ p).max(), rel=1e-10)
+
+
+def test_normalised_gradient_descent_is_scale_free_and_lr_w_decides_the_step():
+    """Issue 13: on the raw Gram of unscaled data the stability cap decides every row's step,
+    so lr_W 1e-2 and 1e-1 compute the same W. Normalised per neighbourhood (the default), W
+    no longer depends on the data's scale, the cap never binds at lr_W <= 0.5 / K_valid, and
+    a larger lr_W gets closer to the exact minimiser in the same 100 steps."""
+    x, nb, m = _random_walk_neighbourhoods(258, 20, seed=21)  # ill-conditioned, like replay
+    big = 100.0
+    raw = {lr: solve_weights_gradient_descent(big * x, big * nb, m, lr=lr, eps=0.0,
+                                              normalize=False) for lr in (1e-2, 1e-1)}
+    assert all(info.capped_fraction == 1.0 for _, info in raw.values())
+    torch.testing.assert_close(raw[1e-2][0], raw[1e-1][0], atol=0, rtol=0)
+
+    out = {lr: solve_weights_gradient_descent(x, nb, m, lr=lr, eps=0.0)
+           for lr in (1e-3, 1e-2, 1e-1)}
+    for lr, (w, info) in out.items():
+        assert info.capped_fraction == 0.0
+        for scale in (1e-3, big):
+            w_s, _ = solve_weights_gradient_descent(scale * x, scale * nb, m, lr=lr, eps=0.0)
+            torch.testing.assert_close(w_s, w, atol=1e-5, rtol=0)
+    loss = {lr: lle_weight_loss(x.double(), nb.double(), w.double(), m).item()
+            for lr, (w, _) in out.items()}
+    exact = lle_weight_loss(x.double(), nb.double(),
+                            solve_weights_closed_form(x, nb, m, reg=1e-9).double(), m).item()
+    assert loss[1e-3] > loss[1e-2] > loss[1e-1] > exact
+    assert (out[1e-1][0] - out[1e-2][0]).abs().max() > 1e-2
+    # Past the stable step the cap takes over (0.5 / lambda_max <= lr on some rows).
+    _, info = solve_weights_gradient_descent(x, nb, m, lr=1.0, eps=0.0)
+    assert 0.0 < info.capped_fraction <= 1.0
+
+
+def test_closed_form_matches_scikit_learn_barycenter_weights():
+    """Independent reference: scikit-learn's LLE weights (C + reg * trace(C) I) w = 1, w / sum
+    (sklearn.manifold._locally_linear.barycenter_weights), on float64 data."""
+    import numpy as np
+    from sklearn.manifold._locally_linear import barycenter_weights
+
+    g = np.random.default_rng(23)
+    data = g.normal(size=(300, 9)).cumsum(axis=0)  # a random walk: close temporal neighbours
+    idx = np.arange(2, 298)
+    neighbour_idx = np.stack([idx - 2, idx - 1, idx + 1, idx + 2], axis=1)
+    for reg in (1e-3, 1e-1):
+        expected = barycenter_weights(data[idx], data, neighbour_idx, reg=reg)
+        got = solve_weights_closed_form(
+            torch.from_numpy(data[idx]), torch.from_numpy(data[neighbour_idx]),
+            torch.ones(len(idx), 4, dtype=torch.bool), reg=reg).numpy()
+        # Our extra floor (1e-10 * trace) is the only difference.
+        np.testing.assert_allclose(got, expected, atol=1e-7, rtol=0)
+        assert np.abs(expected).max() > 0.3  # not a trivial (uniform) answer
 
 
 def test_point_in_affine_hull_is_reconstructed_exactly():

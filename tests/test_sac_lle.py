@@ -191,6 +191,44 @@ def test_connector_batch_path_adds_weights_and_checks_shapes():
               episodes=[], shared_data={})
 
 
+@pytest.mark.parametrize("solver", ["gradient_descent", "closed_form"])
+def test_connector_reports_w_gap_and_capped_rows(solver):
+    """lle/w_gap is L_W of the solver's W over L_W of the closed form, minus 1 (computed here
+    with numpy), 0 for the closed form itself; GD that has not converged stays above it."""
+    from rllib_models.lle_connector import LLE_WEIGHT_INFO
+
+    g = np.random.default_rng(1)
+    walk = g.normal(size=(70, 6)).cumsum(0)  # close temporal neighbours, like replay data
+    t = np.arange(2, 68)
+    obs = walk[t].astype(np.float32)
+    neighbours = np.stack([walk[t - 2], walk[t - 1], walk[t + 1], walk[t + 2]], 1).astype(np.float32)
+    columns = {Columns.OBS: obs, LLE_NEIGHBOUR_OBS: neighbours,
+               LLE_NEIGHBOUR_MASK: np.ones((len(t), 4), bool)}
+    piece = AddLLENeighbourColumns(window=5, w_solver=solver, lr_w=1e-2, n_max_w=5)
+    shared: dict = {}
+    piece(rl_module=None, batch={"m": columns}, episodes=[], shared_data=shared)
+    info = shared[LLE_WEIGHT_INFO]
+    cf_piece = AddLLENeighbourColumns(window=5, w_solver="closed_form")
+    w_cf, _ = cf_piece.solve_weights(obs, neighbours, columns[LLE_NEIGHBOUR_MASK])
+
+    def l_w(w):
+        residual = obs.astype(np.float64) - np.einsum("bk,bkd->bd", w.astype(np.float64),
+                                                      neighbours.astype(np.float64))
+        return float((residual ** 2).sum())
+
+    assert info["loss_w"] == pytest.approx(l_w(columns[LLE_WEIGHTS]), rel=1e-5)
+    assert info["loss_w_closed_form"] == pytest.approx(l_w(w_cf), rel=1e-5)
+    assert info["w_gap"] == pytest.approx(info["loss_w"] / info["loss_w_closed_form"] - 1, rel=1e-9)
+    if solver == "closed_form":
+        assert info["w_gap"] == 0 and info["w_capped_fraction"] == 0 and info["w_iterations"] == 0
+    else:
+        assert info["w_gap"] > 0.05 and info["w_iterations"] == 5
+        assert info["w_capped_fraction"] == 0  # lr 1e-2 < the stable step on normalised data
+        piece = AddLLENeighbourColumns(window=5, w_solver=solver, lr_w=1.0, n_max_w=5)
+        _, big = piece.solve_weights(obs, neighbours, columns[LLE_NEIGHBOUR_MASK])
+        assert 0 < big["w_capped_fraction"] <= 1 and big["w_gap"] < info["w_gap"]
+
+
 # ---- module, learner, optimizers ----------------------------------------------------
 
 
@@ -227,8 +265,10 @@ def test_lle_optimizer_trains_only_lle_parts_and_sac_never_does(ray_local):
                                            LLE_NEIGHBOUR_OBS: neighbours,
                                            LLE_NEIGHBOUR_MASK: mask})
         assert changed(before, module) == {"lle_encoder", "decoder"}
-        assert 1 <= result["z_iterations"] <= 10 and result["w_iterations"] >= 1
-        assert np.isfinite([result["loss_w"], result["loss_z"], result["loss_rec"]]).all()
+        assert 1 <= result["z_iterations"] <= 10 and result["w_iterations"] == 0  # closed form
+        assert result["w_gap"] == 0 and result["w_capped_fraction"] == 0
+        assert np.isfinite([result["loss_w"], result["loss_z"], result["loss_rec"],
+                            result["loss_w_closed_form"]]).all()
         # SAC updates with lambda_rec (the per-update L_rec step) off: the LLE branch is
         # detached in every SAC loss, so nothing of it moves.
         for group in learner.get_optimizer(DEFAULT_MODULE_ID, "lle").param_groups:
@@ -292,6 +332,7 @@ def test_sac_lle_training_logs_lle_metrics_and_checkpoint_restores_lle_optimizer
     result = train(exp, tracking_uri=mlflow_server, progress=None)
     client = MlflowClient(tracking_uri=mlflow_server)
     for name in ("lle/loss_w", "lle/loss_z", "lle/loss_rec", "lle/w_iterations",
+                 "lle/w_gap", "lle/w_capped_fraction", "lle/loss_w_closed_form",
                  "lle/z_iterations", "lle/seconds", "learner/lle_rec_loss"):
         assert client.get_metric_history(result.run_id, name), name
     updates = client.get_metric_history(result.run_id, "lle/num_updates")[-1].value

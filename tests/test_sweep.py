@@ -116,7 +116,10 @@ def test_ablation_and_sensitivity_sweeps():
     assert {e.env.name for e in experiments} == {"Lift"}
     assert {e.method for e in experiments} == {"sac_lle"}
     varied = {path for variant in sensitivity.grid.variants for path in variant}
-    assert varied == {"lle.eps_z", "lle.eps_w", "lle.window", "lle.lr_z", "lle.lr_w"}
+    # Only settings that change the computation (issue 13: eps_w / eps_z never do at the
+    # paper's values, benchmarks/lle_solver.py); lr_w does under the base's GD solver.
+    assert varied == {"lle.window", "lle.lr_z", "lle.lr_w"}
+    assert all(e.lle.w_solver == "gradient_descent" for e in experiments)
     # One at a time: every grid point differs from the paper's values in at most one of them.
     default = Experiment.model_validate(sensitivity.base).lle
     for e in experiments:

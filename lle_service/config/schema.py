@@ -236,15 +236,29 @@ class LLESettings(StrictModel):
     Used by the LLE methods; ignored by plain SAC."""
 
     window: int = Field(5, ge=2, description="Temporal window w; w-1 neighbours per state.")
-    lr_w: PositiveFloat = Field(1e-2, description="Gradient-descent step size for W (eq. 1).")
+    lr_w: PositiveFloat = Field(
+        1e-2, description="w_solver gradient_descent: step size for W (eq. 1) on each "
+        "neighbourhood's Gram matrix normalised to mean squared neighbour distance 1 "
+        "(scale-free; the stable step is >= 0.5 / (window - 1), larger steps are capped at "
+        "it and logged as lle/w_capped_fraction). Unused by closed_form."
+    )
     lr_z: PositiveFloat = Field(1e-3, description="Adam learning rate for z (eq. 2).")
-    eps_w: NonNegativeFloat = Field(1e-15, description="Early-stopping threshold for W.")
+    eps_w: NonNegativeFloat = Field(
+        1e-15, description="w_solver gradient_descent: early-stopping threshold on the "
+        "decrease of L_W (Algorithm 2). Unused by closed_form."
+    )
     eps_z: NonNegativeFloat = Field(1e-10, description="Early-stopping threshold for z.")
-    n_max_w: PositiveInt = Field(100, description="Maximum W steps per LLE update.")
+    n_max_w: PositiveInt = Field(
+        100, description="w_solver gradient_descent: maximum W steps per LLE update."
+    )
     n_max_z: PositiveInt = Field(100, description="Maximum z steps per LLE update.")
     lambda_rec: NonNegativeFloat = Field(1.0, description="Weight of L_rec (eq. 3).")
     w_solver: Literal["gradient_descent", "closed_form"] = Field(
-        "gradient_descent", description="How W is solved (paper: gradient_descent)."
+        "closed_form", description="How W (eq. 1) is solved: 'closed_form' (the exact "
+        "regularised minimiser, the default: measured on replay data it is 10-40x faster "
+        "than 100 GD steps, and the paper's GD at lr_w 1e-2 stays 2-56% above its L_W; "
+        "docs/sac_lle.md) or 'gradient_descent' (the paper's Algorithm 2: projected GD "
+        "with early stopping, lr_w / eps_w / n_max_w)."
     )
     closed_form_reg: PositiveFloat = Field(
         1e-3, description="Gram regulariser of the closed form, times trace(C)."
