@@ -44,17 +44,22 @@ def main() -> None:
                         args.steps or CASES[args.case]["steps"])
             results[method].append(r)
             print(f"  repeat {rep} {method:14s} env_steps/s {r['env_steps_per_s']:7.1f}  "
-                  f"updates/s {r['updates_per_s']:7.1f}  LLE share {100 * r['lle_share']:4.1f}%",
+                  f"per CPU-s {r['env_steps_per_cpu_s']:7.1f}  updates/s "
+                  f"{r['updates_per_s']:7.1f}  LLE share {100 * r['lle_share']:4.1f}%",
                   flush=True)
     med = {m: {k: statistics.median(r[k] for r in rs)
-               for k in ("env_steps_per_s", "updates_per_s", "lle_share")}
+               for k in ("env_steps_per_s", "env_steps_per_cpu_s", "updates_per_s",
+                         "lle_share")}
            for m, rs in results.items()}
     for m, s in med.items():
-        print(f"median {m:14s} env_steps/s {s['env_steps_per_s']:7.1f}  updates/s "
-              f"{s['updates_per_s']:7.1f}  LLE share {100 * s['lle_share']:4.1f}%")
+        print(f"median {m:14s} env_steps/s {s['env_steps_per_s']:7.1f}  per CPU-s "
+              f"{s['env_steps_per_cpu_s']:7.1f}  updates/s {s['updates_per_s']:7.1f}  "
+              f"LLE share {100 * s['lle_share']:4.1f}%")
     for m in args.methods:
         if m != "sac":
             ratio = med[m]["env_steps_per_s"] / med["sac"]["env_steps_per_s"]
+            cpu = med[m]["env_steps_per_cpu_s"] / med["sac"]["env_steps_per_cpu_s"]
+            print(f"ratio {m}/sac env_steps_per_cpu_s: {cpu:.2f}")
             print(f"ratio {m}/sac env_steps_per_s: {ratio:.2f}")
 
 

@@ -12,6 +12,7 @@ orchestration around it differs.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -28,11 +29,13 @@ from rllib_models.lle_update import lle_embedding_update, lle_reconstruction_ste
 from rllib_models.replay_buffer import TransitionRingBuffer
 from rllib_models.sac_lle_module import SACLLERLModule
 from rllib_models.sac_losses import squashed_gaussian_sample
-from rllib_models.sac_module import SACBackboneRLModule
+from rllib_models.sac_module import SACBackboneRLModule, VanillaSACRLModule
 from rllib_models.sac_update import (
+    EAGER,
     SACCounters,
     SACHyperparameters,
     SACOptimizers,
+    compiled_objectives,
     make_adam,
     sac_update,
 )
@@ -55,10 +58,13 @@ class ReferenceSAC:
                             horizon=protocol.horizon, seed=experiment.seed)
         self.low, self.high = self.env.action_space.low, self.env.action_space.high
         self.lle = lle_settings_for(experiment)
-        module_class = SACLLERLModule if METHODS[experiment.method].uses_lle else SACBackboneRLModule
+        model_config = model_config_for(experiment)
+        module_class = (SACLLERLModule if METHODS[experiment.method].uses_lle
+                        else VanillaSACRLModule if model_config.get("architecture") == "vanilla"
+                        else SACBackboneRLModule)
         self.module = module_class(
             observation_space=self.env.observation_space, action_space=self.env.action_space,
-            inference_only=False, model_config=model_config_for(experiment),
+            inference_only=False, model_config=model_config,
         )
         self.module.make_target_networks()
         self.optimizers = SACOptimizers(
@@ -76,8 +82,14 @@ class ReferenceSAC:
             auxiliary_weight=sac.auxiliary.weight,
         )
         self.counters = SACCounters()
+        self.objectives = compiled_objectives() if sac.compile else EAGER
         if self.lle:
             self.lle_optimizer = make_adam(self.module.lle_parameters(), self.lle["lr_z"])
+            # As SACLLELearner: the L_rec step joins the critic step unless the encoder is
+            # shared with SAC (joint), where it runs after the SAC update.
+            if not self.module.joint:
+                self.optimizers.lle = self.lle_optimizer
+            self.hp = dataclasses.replace(self.hp, lambda_rec=self.lle["lambda_rec"])
             self.lle_weights = AddLLENeighbourColumns(
                 window=self.lle["window"], w_solver=self.lle["w_solver"], lr_w=self.lle["lr_w"],
                 eps_w=self.lle["eps_w"], n_max_w=self.lle["n_max_w"],
@@ -116,8 +128,9 @@ class ReferenceSAC:
         obs, actions, rewards, next_obs, terminateds = (torch.from_numpy(a) for a in (
             sampled.obs, sampled.actions, sampled.rewards, sampled.next_obs, sampled.terminateds))
         stats = sac_update(self.module, self.optimizers, self.hp, self.counters,
-                           obs, actions, rewards, next_obs, terminateds)
-        if stats and self.lle:
+                           obs, actions, rewards, next_obs, terminateds,
+                           objectives=self.objectives)
+        if stats and self.lle and self.module.joint:
             lle_reconstruction_step(self.module, self.lle_optimizer, obs, self.lle["lambda_rec"])
         self.num_updates += 1
 

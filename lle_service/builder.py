@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from ray.tune.registry import register_env
 
-from lle_service.config import Experiment
+from lle_service.config import ConfigError, Experiment
 from lle_service.config.methods import METHODS
 from lle_service.envs import make_env
 from rllib_models.sac_algorithm import BackboneSACConfig
@@ -73,6 +73,8 @@ def model_config_for(experiment: Experiment) -> dict[str, Any]:
         "critic_hidden": list(sac.critic_hidden),
         "initial_alpha": sac.initial_alpha,
     }
+    if sac.architecture == "vanilla":  # the schema allows it for plain SAC only
+        model_config["architecture"] = "vanilla"
     if method.auxiliary:
         model_config.update(
             auxiliary=method.auxiliary,
@@ -107,6 +109,28 @@ def lle_settings_for(experiment: Experiment) -> dict[str, Any] | None:
     }
 
 
+def learner_device(setting: str, cuda_device_count: int) -> str:
+    """``sac.device`` -> where the learner runs, "cpu" or "cuda", given how many CUDA devices
+    torch sees in this process (in a Tune trial: the GPUs the trial reserved).
+
+    Raises ConfigError (one line naming the field) for 'cuda' without a visible device."""
+    if setting == "cuda" and cuda_device_count < 1:
+        raise ConfigError([
+            "sac.device: 'cuda' but torch sees no CUDA device in this process (a CPU build of "
+            "torch, no GPU, or a sweep trial without resources_per_trial.gpus); allowed "
+            "here: auto, cpu"])
+    if setting == "auto":
+        return "cuda" if cuda_device_count > 0 else "cpu"
+    return setting
+
+
+def learner_resources(device: str) -> dict[str, Any]:
+    """RLlib's ``learners()`` settings placing the one local learner on ``device``: with
+    num_learners=0 and num_gpus_per_learner=1 the local learner takes the process's first
+    visible GPU (``ray.rllib.utils.framework.get_device``); env runners stay on the CPU."""
+    return {"num_learners": 0, "num_gpus_per_learner": 1 if device == "cuda" else 0}
+
+
 def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
     """The full RLlib config of one experiment's training run."""
     register_env(RLLIB_ENV_NAME, rllib_env_creator)
@@ -131,7 +155,7 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
             num_envs_per_env_runner=sac.num_envs_per_env_runner,
             num_cpus_per_env_runner=1,
         )
-        .learners(num_learners=0)
+        .learners(**learner_resources(learner_device(sac.device, torch.cuda.device_count())))
         .rl_module(model_config=model_config)
         .training(
             gamma=sac.gamma,
@@ -169,6 +193,7 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
         .debugging(seed=experiment.seed, log_level="ERROR")
     )
     config.torch_threads = sac.torch_threads  # read by _on_environment_created
+    config.compile_update = sac.compile
     # One training_step() call per iteration's worth of cycles (metrics reduced once).
     config.cycles_per_training_step = max(
         1, experiment.tracking.log_every_env_steps // protocol.train_every)

@@ -23,8 +23,12 @@ class SelfAttentionFusion(nn.Module):
     Each group of ``token_size`` adjacent features is a token (token_size = 1 gives the
     paper's 2d scalar tokens and its 2d x 2d attention maps):
         token_i = W_in f_i + p_i   (W_in: token_size -> e shared, p_i a learned position)
-        f = f_cat + W_out SDPA(Q, K, V)   reshaped back to [B, 2d].
-    Training uses the fused SDPA kernel; ``attention_weights`` computes the maps on request.
+        f = f_cat + W_out softmax(Q K^T / sqrt(e)) V   reshaped back to [B, 2d].
+    On CUDA the attention runs in ``scaled_dot_product_attention``'s fused kernels; on the CPU
+    it is written out (two batched matmuls and a softmax): for these shapes SDPA takes its
+    math fallback there, whose masked-row handling (isneginf / all / where) made it 1.16x
+    slower forward+backward and 1.8x slower without gradients at batch 256 and 32 tokens
+    (``benchmarks/attention_kernel.py``, issue 13).
     """
 
     def __init__(self, num_features: int, token_size: int = 1, embed_dim: int = 16):
@@ -50,13 +54,19 @@ class SelfAttentionFusion(nn.Module):
     def forward(self, f_cat: torch.Tensor) -> torch.Tensor:
         """f_cat [B, 2d] -> f [B, 2d]."""
         q, k, v = self._qkv(f_cat)
-        y = F.scaled_dot_product_attention(q, k, v)  # [B, T, e]
+        if q.is_cuda:  # the fused kernels want [B, heads, T, e]
+            y = F.scaled_dot_product_attention(q[:, None], k[:, None], v[:, None])[:, 0]
+        else:
+            y = self._weights(q, k) @ v  # [B, T, e]
         return f_cat + self.token_out(y).reshape(f_cat.shape[0], -1)
+
+    def _weights(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.embed_dim), dim=-1)
 
     def attention_weights(self, f_cat: torch.Tensor) -> torch.Tensor:
         """softmax(Q K^T / sqrt(e)) [B, T, T]; each row sums to one."""
         q, k, _ = self._qkv(f_cat)
-        return torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.embed_dim), dim=-1)
+        return self._weights(q, k)
 
 
 class ConcatFusion(nn.Module):

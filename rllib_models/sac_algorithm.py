@@ -28,6 +28,7 @@ import time
 from typing import Any
 
 import numpy as np
+import torch
 
 from ray.rllib.algorithms.sac import SAC, SACConfig
 from ray.rllib.core import DEFAULT_MODULE_ID
@@ -58,7 +59,7 @@ from rllib_models.replay_buffer import TransitionRingBuffer
 from rllib_models.sac_learner import BackboneSACLearner
 from rllib_models.sac_lle_learner import SACLLELearner
 from rllib_models.sac_lle_module import SACLLERLModule
-from rllib_models.sac_module import SACBackboneRLModule
+from rllib_models.sac_module import SACBackboneRLModule, VanillaSACRLModule
 
 NUM_UPDATES_LIFETIME = "num_sac_updates_lifetime"
 BUFFER_SIZE = "replay_buffer_size"
@@ -77,7 +78,8 @@ class BackboneSACConfig(SACConfig):
         lle: SAC-LLE's settings (switches to the SAC-LLE module and learner).
         auxiliary_weight: weight of a baseline's auxiliary loss in the critic loss.
     ``num_steps_sampled_before_learning_starts`` is the random warm-up length;
-    ``torch_threads`` and ``cycles_per_training_step`` are plain attributes.
+    ``torch_threads``, ``cycles_per_training_step`` and ``compile_update`` are plain
+    attributes.
     """
 
     def __init__(self, algo_class: type | None = None):
@@ -92,6 +94,8 @@ class BackboneSACConfig(SACConfig):
         self.torch_threads = 1
         # Protocol cycles per training_step() call (see BackboneSAC.training_step).
         self.cycles_per_training_step = 1
+        # torch.compile the update's loss functions (rllib_models.sac_update).
+        self.compile_update = False
         # SAC-LLE settings (None = plain SAC): window, lr_w, lr_z, eps_w, eps_z, n_max_w,
         # n_max_z, lambda_rec, w_solver, closed_form_reg, batch_size, update_interval,
         # update_interval_unit.
@@ -144,7 +148,11 @@ class BackboneSACConfig(SACConfig):
         return SACLLELearner if self.lle else BackboneSACLearner
 
     def get_default_rl_module_spec(self) -> RLModuleSpec:
-        return RLModuleSpec(module_class=SACLLERLModule if self.lle else SACBackboneRLModule)
+        if self.lle:
+            return RLModuleSpec(module_class=SACLLERLModule)
+        if self.model_config.get("architecture") == "vanilla":
+            return RLModuleSpec(module_class=VanillaSACRLModule)
+        return RLModuleSpec(module_class=SACBackboneRLModule)
 
     def build_env_to_module_connector(self, env=None, spaces=None, device=None):
         pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
@@ -208,6 +216,9 @@ class BackboneSAC(SAC):
         self._lle_schedule = self._new_lle_schedule() if config.lle else None
         # True after a restore without the buffer: the warm-up refill acts with the policy.
         self._refill_with_policy = False
+        # (env-runner parameter, learner parameter) pairs copied after each cycle when the
+        # learner runs on another device in this process (see below); else empty.
+        self._weight_copies: list[tuple[Any, Any]] = []
         self._weights_shared = self._share_weights_with_local_env_runner()
 
     def _share_weights_with_local_env_runner(self) -> bool:
@@ -218,7 +229,9 @@ class BackboneSAC(SAC):
         The measured alternative, ``sync_weights`` after every update, cost 12% of a UTD-1
         training step here (most of it a ``ray.put`` of the weights). Optimizers and
         ``load_state_dict`` update parameters in place, so the sharing survives training
-        and checkpoint restores.
+        and checkpoint restores. With the learner on a GPU (``sac.device``) the env runner
+        keeps acting on the CPU: its parameters are then refreshed by an in-place device ->
+        host copy after each cycle (``_weight_copies``), still without ``ray.put``.
         """
         runner = self.env_runner_group.local_env_runner
         if self.env_runner_group.num_remote_workers() > 0 or runner is None or runner.module is None:
@@ -232,9 +245,20 @@ class BackboneSAC(SAC):
             env_module = env_module[DEFAULT_MODULE_ID]
         env_module = env_module.unwrapped()
         learner_params = dict(learner_module.named_parameters())
-        for name, param in env_module.named_parameters():
-            param.data = learner_params[name].data
+        pairs = [(param, learner_params[name]) for name, param in env_module.named_parameters()]
+        if any(p.device != q.device for p, q in pairs):
+            self._weight_copies = pairs
+            self._copy_weights()
+            return True
+        for param, learner_param in pairs:
+            param.data = learner_param.data
         return True
+
+    def _copy_weights(self) -> None:
+        """Learner (GPU) -> local env runner (CPU) parameters, in place (one copy each)."""
+        with torch.no_grad():
+            for env_param, learner_param in self._weight_copies:
+                env_param.copy_(learner_param)
 
     def _new_lle_schedule(self) -> LLESchedule:
         """Counting starts at update 0, or after the random warm-up's env steps."""
@@ -345,7 +369,9 @@ class BackboneSAC(SAC):
                     self._lle_updates_due()
             if self._lle_schedule and self._lle_schedule.unit == "env_steps":
                 self._lle_updates_due()
-            if not self._weights_shared:
+            if self._weight_copies:
+                self._copy_weights()
+            elif not self._weights_shared:
                 self.env_runner_group.sync_weights(
                     from_worker_or_learner_group=self.learner_group, inference_only=True)
             sample_s += t1 - t0
@@ -387,6 +413,8 @@ class BackboneSAC(SAC):
 
     def set_state(self, state: dict) -> None:
         super().set_state(state)
+        if self._weight_copies:  # restored in place on the learner's device: refresh the CPU copy
+            self._copy_weights()
         self._num_updates = state.get("num_sac_updates", self._num_updates)
         schedule = self._lle_schedule
         if "transition_buffer" in state:

@@ -34,9 +34,11 @@ from ray.rllib.utils.typing import ModuleID
 
 from rllib_models.sac_module import SACBackboneRLModule
 from rllib_models.sac_update import (
+    EAGER,
     SACCounters,
     SACHyperparameters,
     SACOptimizers,
+    compiled_objectives,
     make_adam,
     sac_update,
 )
@@ -59,6 +61,9 @@ class BackboneSACLearner(SACTorchLearner):
         # logged once per update() call.
         self._stat_sums: dict[ModuleID, dict[str, torch.Tensor]] = {}
         self._stat_counts: dict[ModuleID, dict[str, int]] = {}
+        # The update's loss functions: compiled with torch.compile if the config asks.
+        self._objectives = (compiled_objectives() if getattr(self.config, "compile_update", False)
+                            else EAGER)
 
     def configure_optimizers_for_module(self, module_id: ModuleID, config=None) -> None:
         module: SACBackboneRLModule = self._module[module_id].unwrapped()
@@ -91,23 +96,14 @@ class BackboneSACLearner(SACTorchLearner):
         config = self.config.get_config_for_module(module_id)
         module: SACBackboneRLModule = self.module[module_id].unwrapped()
         if module_id not in self._hyperparameters:
-            self._hyperparameters[module_id] = SACHyperparameters(
-                gamma=config.gamma, tau=config.tau, policy_frequency=config.policy_frequency,
-                target_network_frequency=config.target_network_frequency,
-                target_entropy=self._target_entropy(module, config),
-                autotune_alpha=config.autotune_alpha,
-                auxiliary_weight=config.auxiliary_weight,
-            )
-            self._optimizers[module_id] = SACOptimizers(
-                critic=self.get_optimizer(module_id, "critic"),
-                actor=self.get_optimizer(module_id, "actor"),
-                alpha=self.get_optimizer(module_id, "alpha"),
-            )
+            self._hyperparameters[module_id] = self._update_hyperparameters(module, config)
+            self._optimizers[module_id] = self._update_optimizers(module_id, module)
         counters = self._counters.setdefault(module_id, SACCounters())
         stats = sac_update(
             module, self._optimizers[module_id], self._hyperparameters[module_id], counters,
             batch[Columns.OBS], batch[Columns.ACTIONS], batch[Columns.REWARDS],
             batch[Columns.NEXT_OBS], batch[Columns.TERMINATEDS],
+            objectives=self._objectives,
         )
         if not stats:
             return torch.tensor(float("nan"))
@@ -118,6 +114,22 @@ class BackboneSACLearner(SACTorchLearner):
             sums[key] = sums[key] + value if key in sums else value
             counts[key] = counts.get(key, 0) + 1
         return stats["critic_loss"]
+
+    def _update_hyperparameters(self, module: SACBackboneRLModule, config) -> SACHyperparameters:
+        return SACHyperparameters(
+            gamma=config.gamma, tau=config.tau, policy_frequency=config.policy_frequency,
+            target_network_frequency=config.target_network_frequency,
+            target_entropy=self._target_entropy(module, config),
+            autotune_alpha=config.autotune_alpha,
+            auxiliary_weight=config.auxiliary_weight,
+        )
+
+    def _update_optimizers(self, module_id: ModuleID, module: SACBackboneRLModule) -> SACOptimizers:
+        return SACOptimizers(
+            critic=self.get_optimizer(module_id, "critic"),
+            actor=self.get_optimizer(module_id, "actor"),
+            alpha=self.get_optimizer(module_id, "alpha"),
+        )
 
     def _after_sac_step(
         self,
@@ -185,8 +197,7 @@ class BackboneSACLearner(SACTorchLearner):
         self.before_gradient_based_update(timesteps=timesteps)
         self._weights_seq_no += 1
         for module_id, columns in batch.policy_batches.items():
-            tensors = {key: torch.from_numpy(np.asarray(columns[key])).to(self._device)
-                       for key in _SAC_COLUMNS}
+            tensors = {key: self._to_device(columns[key]) for key in _SAC_COLUMNS}
             n = len(tensors[Columns.REWARDS])
             for start in range(0, n - minibatch_size + 1, minibatch_size):
                 self._sac_step(module_id, {k: v[start:start + minibatch_size]
@@ -197,6 +208,15 @@ class BackboneSACLearner(SACTorchLearner):
             return None
         self.flush_stats()
         return self.metrics.reduce()
+
+    def _to_device(self, column) -> torch.Tensor:
+        """A numpy column of a whole update() call's batch -> a tensor on the learner's
+        device, moved once (then sliced into minibatches). For a GPU it goes through pinned
+        host memory, so the copy is one asynchronous DMA transfer the updates queue behind."""
+        tensor = torch.from_numpy(np.asarray(column))
+        if self._device.type == "cpu":
+            return tensor
+        return tensor.pin_memory().to(self._device, non_blocking=True)
 
     def get_state(self, *args, **kwargs) -> dict:
         state = super().get_state(*args, **kwargs)

@@ -3,7 +3,9 @@
 * Its own optimizer ("lle", Adam at lr_z) over the LLE encoder and the decoder A only,
   registered with RLlib so its state is checkpointed with the learner.
 * Per SAC update (Algorithm 1, line "update z_LLE with eq. 3"): one L_rec step on the
-  minibatch's states.
+  minibatch's states, taken with the critic step (one LLE-encoder forward, one backward over
+  disjoint parameter sets: ``rllib_models.sac_update``); the joint variant, whose encoder
+  SAC shares, takes it separately after the SAC update.
 * ``lle_update``: the full LLE_Update (Algorithm 2) on a fresh batch of ``lle_batch_size``
   states with their temporal neighbours: W by the LLE learner connector (eq. 1), then the z
   loop on L_z + lambda_rec * L_rec (eqs. 2-3) with early stopping. The algorithm calls it
@@ -13,6 +15,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -32,7 +35,7 @@ from rllib_models.lle_connector import (
 )
 from rllib_models.lle_update import lle_embedding_update, lle_reconstruction_step
 from rllib_models.sac_learner import BackboneSACLearner
-from rllib_models.sac_update import make_adam
+from rllib_models.sac_update import SACHyperparameters, SACOptimizers, make_adam
 from rllib_models.sac_lle_module import SACLLERLModule
 
 
@@ -58,7 +61,21 @@ class SACLLELearner(BackboneSACLearner):
             lr_or_lr_schedule=config.lle["lr_z"],
         )
 
+    def _update_hyperparameters(self, module: SACLLERLModule, config) -> SACHyperparameters:
+        return dataclasses.replace(super()._update_hyperparameters(module, config),
+                                   lambda_rec=config.lle["lambda_rec"])
+
+    def _update_optimizers(self, module_id: ModuleID, module: SACLLERLModule) -> SACOptimizers:
+        optimizers = super()._update_optimizers(module_id, module)
+        if not module.joint:  # disjoint parameter sets: L_rec joins the critic's backward
+            optimizers.lle = self.get_optimizer(module_id, "lle")
+        return optimizers
+
     def _after_sac_step(self, module_id, module: SACLLERLModule, batch, stats) -> None:
+        if not module.joint:
+            return  # sac_update took the L_rec step with the critic step
+        # Joint: the encoder is shared with SAC, so L_rec steps after the critic step, on the
+        # encoder the critic step just moved (Algorithm 1's order).
         loss = lle_reconstruction_step(
             module, self.get_optimizer(module_id, "lle"), batch[Columns.OBS],
             self.config.get_config_for_module(module_id).lle["lambda_rec"],

@@ -21,7 +21,12 @@ import torch
 from torch import nn
 
 from rllib_models.fusion import SelfAttentionFusion, make_fusion
-from rllib_models.sac_module import DEFAULT_MODEL_CONFIG, SACBackboneRLModule, mlp
+from rllib_models.sac_module import (
+    DEFAULT_MODEL_CONFIG,
+    SACBackboneRLModule,
+    mlp,
+    parallel_mlps,
+)
 
 DEFAULT_LLE_MODEL_CONFIG: dict[str, Any] = {
     **DEFAULT_MODEL_CONFIG,
@@ -30,6 +35,7 @@ DEFAULT_LLE_MODEL_CONFIG: dict[str, Any] = {
     "token_size": 1,
     "token_embed_dim": 16,
     "joint": False,
+    "batched_encoders": False,
 }
 
 
@@ -38,6 +44,7 @@ class SACLLERLModule(SACBackboneRLModule):
         cfg = {**DEFAULT_LLE_MODEL_CONFIG, **cfg}
         d = int(cfg["feature_dim"])
         self.joint = bool(cfg["joint"])
+        self.batched_encoders = bool(cfg["batched_encoders"])
         self.lle_feature_dim = d
         self.encoder = mlp(self.obs_dim, list(cfg["encoder_hidden"]), d)
         if not self.inference_only:
@@ -47,6 +54,8 @@ class SACLLERLModule(SACBackboneRLModule):
             return d
         self.fusion_kind = str(cfg["fusion"])
         self.lle_encoder = mlp(self.obs_dim, list(cfg["lle_encoder_hidden"]), d)
+        if self.batched_encoders and list(cfg["lle_encoder_hidden"]) != list(cfg["encoder_hidden"]):
+            raise ValueError("batched_encoders needs lle_encoder_hidden == encoder_hidden")
         self.fusion = make_fusion(
             self.fusion_kind, 2 * d,
             token_size=int(cfg["token_size"]), embed_dim=int(cfg["token_embed_dim"]),
@@ -73,6 +82,31 @@ class SACLLERLModule(SACBackboneRLModule):
         if self.joint:
             return self.target_encoder(obs)
         return self.target_fusion(self.fused_input(obs, self.target_encoder))
+
+    def update_features(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """f(s) and z_lle from ONE forward of the LLE encoder (issue 13): f(s) reads it
+        detached, the L_rec term of the same update reads it with gradients. Joint: the one
+        encoder is shared with SAC, so there is no separate branch (None)."""
+        if self.joint:
+            return self.encoder(obs), None
+        z_rew, z_lle = self._encode(obs, [self.encoder, self.lle_encoder])
+        return self.fusion(torch.cat([z_rew, z_lle.detach()], dim=-1)), z_lle
+
+    @torch.no_grad()
+    def next_features(self, next_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """f(s') and f'(s') with one forward of the LLE encoder (the targets use the online
+        LLE encoder, docs/design.md §4)."""
+        if self.joint:
+            return self.encoder(next_obs), self.target_encoder(next_obs)
+        z_rew, z_lle, z_target = self._encode(
+            next_obs, [self.encoder, self.lle_encoder, self.target_encoder])
+        return (self.fusion(torch.cat([z_rew, z_lle], dim=-1)),
+                self.target_fusion(torch.cat([z_target, z_lle], dim=-1)))
+
+    def _encode(self, obs: torch.Tensor, encoders: list[nn.Module]) -> list[torch.Tensor]:
+        if self.batched_encoders:
+            return parallel_mlps(encoders, obs)
+        return [encoder(obs) for encoder in encoders]
 
     def lle_parameters(self) -> list[nn.Parameter]:
         """What the LLE optimizer trains: the LLE encoder (the shared one if joint) and A."""

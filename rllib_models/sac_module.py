@@ -11,6 +11,8 @@ SAC module (a two-stream Q encoder plus a 256x256 fusion net, ~8x the parameters
 head takes [f(s), a] directly, as in CleanRL.
 
 The env runners hold an inference-only copy: the encoder and the actor head, nothing else.
+``VanillaSACRLModule`` is CleanRL's layout instead (no encoder; actor and critics on the raw
+observation).
 """
 
 from __future__ import annotations
@@ -51,6 +53,27 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
         in_dim = width
     layers.append(nn.Linear(in_dim, out_dim))
     return nn.Sequential(*layers)
+
+
+def parallel_mlps(mlps: list[nn.Sequential], x: torch.Tensor) -> list[torch.Tensor]:
+    """``[mlp(x) for mlp in mlps]`` as one batched computation, for MLPs of one shape made by
+    :func:`mlp` (issue 13: SAC-LLE runs two or three same-shaped encoders on one input).
+
+    The first layers share the input: one matmul with the concatenated weights; deeper layers
+    are one ``baddbmm`` over the stacked weights. Every parameter stays its own tensor (each
+    has its own optimizer), so the concatenation / stacking is redone per call and gradients
+    flow back through it. x [B, D] -> n tensors [B, out].
+    """
+    layers = [[m for m in net if isinstance(m, nn.Linear)] for net in mlps]
+    first = [ls[0] for ls in layers]
+    h = torch.nn.functional.linear(x, torch.cat([l.weight for l in first]),
+                                   torch.cat([l.bias for l in first]))
+    h = h.view(x.shape[0], len(mlps), -1).transpose(0, 1)  # [n, B, H]
+    for depth in range(1, len(layers[0])):
+        weight = torch.stack([ls[depth].weight for ls in layers])  # [n, out, in]
+        bias = torch.stack([ls[depth].bias for ls in layers])  # [n, out]
+        h = torch.baddbmm(bias[:, None, :], torch.relu(h), weight.transpose(1, 2))
+    return list(h.unbind(0))
 
 
 class SquashedGaussian(TorchSquashedGaussian):
@@ -116,6 +139,20 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
         """The target networks' f'(s) [B, F]."""
         return self.target_encoder(obs)
 
+    def update_features(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """What the critic step needs from obs [B, D]: f(s) [B, F] with gradients and, for a
+        module with a separately trained representation (SAC-LLE's LLE encoder), that
+        representation's output from the same forward pass, with gradients for its own loss
+        (detached inside f(s)); None here."""
+        return self.features(obs), None
+
+    @torch.no_grad()
+    def next_features(self, next_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(f(s'), f'(s')) [B, F] each for the TD target: the online features the policy
+        samples a' from, and the target networks' features Q' reads; a subclass computes
+        what the two share once."""
+        return self.features(next_obs), self.target_features(next_obs)
+
     # ---- heads -----------------------------------------------------------------------
 
     def policy(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -132,7 +169,13 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
 
     def target_q_min(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """min_k Q'_k(f'(s), a) [B] through the target encoder and critics."""
-        x = torch.cat([self.target_features(obs), actions], dim=-1)
+        return self.target_q_min_from_features(self.target_features(obs), actions)
+
+    def target_q_min_from_features(
+        self, target_features: torch.Tensor, actions: torch.Tensor
+    ) -> torch.Tensor:
+        """min_k Q'_k(f'(s), a) [B] from the target features f'(s) [B, F]."""
+        x = torch.cat([target_features, actions], dim=-1)
         return torch.min(self.target_q1(x), self.target_q2(x)).squeeze(-1)
 
     def critic_parameters(self) -> list[nn.Parameter]:
@@ -191,3 +234,22 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
     def compute_q_values(self, batch: dict[str, Any], **kwargs) -> torch.Tensor:
         q1, q2 = self.q_values(self.features(batch[Columns.OBS]), batch[Columns.ACTIONS])
         return torch.min(q1, q2)
+
+
+class VanillaSACRLModule(SACBackboneRLModule):
+    """CleanRL's SAC layout (``sac.architecture: vanilla``, plain SAC only; docs/design.md §4):
+    the actor obs -> 256 -> 256 -> (mean, log_std) and the twin critics [obs, a] -> 256 ->
+    256 -> Q are independent MLPs on the raw observation, with no shared encoder. The point
+    of reference against an independent SAC implementation, not the paper's comparison."""
+
+    representation_names: tuple[str, ...] = ()
+
+    def _build_representation(self, cfg: dict[str, Any]) -> int:
+        return self.obs_dim
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs
+
+    def target_features(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs
+

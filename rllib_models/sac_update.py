@@ -6,14 +6,27 @@ Order (CleanRL's ``sac_continuous_action.py``): critic step (which also trains t
 representation); every ``policy_frequency``-th critic step, ``policy_frequency`` actor and
 alpha steps on the critic step's detached features; a Polyak step of the targets every
 ``target_network_frequency`` critic steps.
+
+SAC-LLE (Algorithm 1) also takes one L_rec step on the LLE encoder and decoder per update.
+With an ``lle`` optimizer (and ``lambda_rec`` > 0) that step is part of the critic step
+(issue 13): the LLE encoder runs once on the minibatch (f(s) reads it detached, L_rec with
+gradients), and one backward runs over critic loss + lambda_rec * L_rec, whose parameter sets
+are disjoint, so each optimizer steps on exactly its own loss's gradients, as two separate
+steps would (``tests/test_update_levers.py`` checks the parameters).
+
+The losses are pure tensor functions (:func:`critic_objective`, :func:`actor_objective`) so
+``torch.compile`` can take them (:func:`compiled_objectives`); the Python bookkeeping, the
+finiteness checks and the optimizer steps stay outside the compiled graphs.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import torch
 
+from rllib_models.lle import reconstruction_loss
 from rllib_models.sac_losses import (
     actor_loss,
     alpha_loss,
@@ -33,6 +46,8 @@ class SACHyperparameters:
     target_entropy: float
     autotune_alpha: bool
     auxiliary_weight: float = 1.0
+    #: SAC-LLE's weight of the per-update L_rec term (Algorithm 1); used with an lle optimizer.
+    lambda_rec: float = 0.0
 
 
 @dataclass
@@ -40,6 +55,9 @@ class SACOptimizers:
     critic: torch.optim.Optimizer  # representation + Q heads
     actor: torch.optim.Optimizer  # actor head only
     alpha: torch.optim.Optimizer  # log(alpha)
+    #: SAC-LLE: the LLE encoder + decoder A, stepped on the update's L_rec term (None: no
+    #: such term, e.g. plain SAC, or the joint variant whose L_rec step runs separately).
+    lle: torch.optim.Optimizer | None = None
 
 
 @dataclass
@@ -66,6 +84,82 @@ def target_network_parameters(module) -> tuple[list[torch.Tensor], list[torch.Te
     return online, target
 
 
+def critic_objective(
+    module,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    next_obs: torch.Tensor,
+    terminateds: torch.Tensor,
+    alpha: torch.Tensor,
+    gamma: float,
+    auxiliary_weight: float,
+    lambda_rec: float,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, dict[str, torch.Tensor]]:
+    """The critic step's losses, a pure tensor function (no host syncs, no optimizer).
+
+    Returns the critic loss (twin MSE plus a baseline's weighted auxiliary loss) [scalar],
+    lambda_rec * L_rec (eq. 3) on the module's separately trained representation, or None
+    (lambda_rec 0, or the module has none), the features f(s) [B, F] with gradients, and
+    detached statistics. The TD target is computed without gradients.
+    """
+    with torch.no_grad():
+        next_features, next_target_features = module.next_features(next_obs)
+        next_mean, next_log_std = module.policy(next_features)
+        next_actions, next_logp = squashed_gaussian_sample(next_mean, next_log_std)
+        target = soft_td_target(
+            rewards, terminateds, module.target_q_min_from_features(next_target_features,
+                                                                    next_actions),
+            next_logp, alpha, gamma,
+        )
+    features, separate = module.update_features(obs)
+    q1, q2 = module.q_values(features, actions)
+    loss_q = critic_loss(q1, q2, target)
+    stats = {"critic_loss": loss_q.detach(), "q_mean": q1.detach().mean(),
+             "target_q_mean": target.mean()}
+    loss = loss_q
+    auxiliary = getattr(module, "auxiliary", None)
+    if auxiliary is not None:  # a baseline's auxiliary loss on z = e_r(x), added here
+        aux_loss, aux_stats = auxiliary(module=module, z=features, obs=obs, actions=actions,
+                                        rewards=rewards, next_obs=next_obs)
+        loss = loss + auxiliary_weight * aux_loss
+        stats.update(aux_stats)
+    rec = None
+    if lambda_rec > 0 and separate is not None:
+        rec = lambda_rec * reconstruction_loss(obs, module.decoder(separate))
+    return loss, rec, features, stats
+
+
+def actor_objective(
+    module, features: torch.Tensor, alpha: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The actor loss on detached features [B, F] and log pi of the sampled actions [B]
+    (pure; the caller freezes the Q heads so gradients reach the actor only)."""
+    mean, log_std = module.policy(features)
+    pi_actions, logp = squashed_gaussian_sample(mean, log_std)
+    q1_pi, q2_pi = module.q_values(features, pi_actions)
+    return actor_loss(logp, torch.min(q1_pi, q2_pi), alpha), logp
+
+
+@dataclass(frozen=True)
+class Objectives:
+    """The loss functions :func:`sac_update` calls: eager by default, or compiled."""
+
+    critic: Callable[..., Any] = critic_objective
+    actor: Callable[..., Any] = actor_objective
+
+
+EAGER = Objectives()
+
+
+def compiled_objectives(**compile_kwargs: Any) -> Objectives:
+    """:func:`critic_objective` and :func:`actor_objective` under ``torch.compile`` (inductor;
+    forward and backward are compiled on first use, one graph each, recompiled only if a
+    shape or a module's structure changes). ``sac.compile`` in the schema."""
+    return Objectives(critic=torch.compile(critic_objective, **compile_kwargs),
+                      actor=torch.compile(actor_objective, **compile_kwargs))
+
+
 def sac_update(
     module,
     optimizers: SACOptimizers,
@@ -76,42 +170,43 @@ def sac_update(
     rewards: torch.Tensor,
     next_obs: torch.Tensor,
     terminateds: torch.Tensor,
+    objectives: Objectives = EAGER,
 ) -> dict[str, torch.Tensor]:
     """One SAC update on one minibatch (obs/next_obs [B, D], actions [B, A] in [-1, 1],
     rewards/terminateds [B]). Returns detached scalar statistics; an empty dict if the
     step was skipped because the critic loss was not finite (NaN rewards, exploded
-    targets), in which case nothing was written to the weights or the Adam moments."""
-    stats: dict[str, torch.Tensor] = {}
+    targets), in which case nothing was written to the weights or the Adam moments. A
+    non-finite L_rec term alone skips only the LLE optimizer's step."""
     alpha = module.log_alpha.detach().exp()
-    with torch.no_grad():
-        next_mean, next_log_std = module.policy(module.features(next_obs))
-        next_actions, next_logp = squashed_gaussian_sample(next_mean, next_log_std)
-        target = soft_td_target(
-            rewards, terminateds, module.target_q_min(next_obs, next_actions),
-            next_logp, alpha, hp.gamma,
-        )
-    features = module.features(obs)
-    q1, q2 = module.q_values(features, actions)
-    loss_q = critic_loss(q1, q2, target)
-    loss = loss_q
-    auxiliary = getattr(module, "auxiliary", None)
-    if auxiliary is not None:  # a baseline's auxiliary loss on z = e_r(x), added here
-        aux_loss, aux_stats = auxiliary(module=module, z=features, obs=obs, actions=actions,
-                                        rewards=rewards, next_obs=next_obs)
-        loss = loss_q + hp.auxiliary_weight * aux_loss
-        stats.update(aux_stats)
-    if not torch.isfinite(loss):
+    lambda_rec = hp.lambda_rec if optimizers.lle is not None else 0.0
+    loss, rec, features, stats = objectives.critic(
+        module, obs, actions, rewards, next_obs, terminateds, alpha, hp.gamma,
+        hp.auxiliary_weight, lambda_rec)
+    # One host sync for both checks: a NaN must never reach the weights or Adam's moments.
+    finite = torch.isfinite(torch.stack([loss, rec]) if rec is not None else loss).tolist()
+    finite = finite if isinstance(finite, list) else [finite]
+    if not finite[0]:
         counters.skipped_updates += 1
         return {}
+    if rec is not None and not finite[1]:
+        rec = None
     optimizers.critic.zero_grad(set_to_none=True)
-    loss.backward()
+    if rec is None:
+        loss.backward()
+    else:
+        optimizers.lle.zero_grad(set_to_none=True)
+        # Disjoint parameter sets (f(s) reads the LLE encoder detached; L_rec touches only
+        # the LLE encoder and the decoder): one backward gives each optimizer its own grads.
+        (loss + rec).backward()
     optimizers.critic.step()
+    if rec is not None:
+        optimizers.lle.step()
+        stats["lle_rec_loss"] = rec.detach()
+    auxiliary = getattr(module, "auxiliary", None)
     if auxiliary is not None:
         auxiliary.after_update(module)
     counters.critic_updates += 1
     n = counters.critic_updates
-    stats.update(critic_loss=loss_q.detach(), q_mean=q1.detach().mean(),
-                 target_q_mean=target.mean())
 
     if n % hp.policy_frequency == 0:
         # The critic step's features, detached: the actor never trains the representation,
@@ -119,15 +214,12 @@ def sac_update(
         features = features.detach()
         q_head_params = module.q_head_parameters()
         for _ in range(hp.policy_frequency):
-            mean, log_std = module.policy(features)
-            pi_actions, logp = squashed_gaussian_sample(mean, log_std)
             # Gradients reach the actor through the actions only.
             for p in q_head_params:
                 p.requires_grad_(False)
-            q1_pi, q2_pi = module.q_values(features, pi_actions)
+            loss_pi, logp = objectives.actor(module, features, alpha)
             for p in q_head_params:
                 p.requires_grad_(True)
-            loss_pi = actor_loss(logp, torch.min(q1_pi, q2_pi), alpha)
             optimizers.actor.zero_grad(set_to_none=True)
             loss_pi.backward()
             optimizers.actor.step()

@@ -77,10 +77,13 @@ def test_attention_maps_have_the_right_shape_and_rows_sum_to_one(token_size):
     maps = fusion.attention_weights(f_cat)
     assert maps.shape == (5, 16 // token_size, 16 // token_size)
     torch.testing.assert_close(maps.sum(-1), torch.ones(5, 16 // token_size))
-    # The fused kernel computes the same attention as the explicit weights.
+    # The forward computes the attention the maps show, and what torch's SDPA computes.
     q, k, v = fusion._qkv(f_cat)
     explicit = f_cat + fusion.token_out(maps @ v).reshape(5, -1)
     torch.testing.assert_close(fusion(f_cat), explicit, rtol=1e-5, atol=1e-5)
+    sdpa = f_cat + fusion.token_out(
+        torch.nn.functional.scaled_dot_product_attention(q, k, v)).reshape(5, -1)
+    torch.testing.assert_close(fusion(f_cat), sdpa, rtol=1e-5, atol=1e-5)
 
 
 def test_fusions_keep_the_width_and_do_what_they_say():

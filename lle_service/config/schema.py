@@ -224,6 +224,28 @@ class SACSettings(StrictModel):
         1, description="Vectorised envs per env runner."
     )
     auxiliary: AuxiliarySettings = Field(default_factory=AuxiliarySettings)
+    architecture: Literal["shared_encoder", "vanilla"] = Field(
+        "shared_encoder",
+        description="Network layout. 'shared_encoder' (every paper method): a reward "
+        "encoder D -> 256 -> feature_dim shared by the actor and both critics. 'vanilla' "
+        "(method sac only): CleanRL's layout, independent actor and twin critic MLPs "
+        "(actor_hidden, critic_hidden) on the raw observation, no encoder; the reference "
+        "point against an independent SAC implementation (docs/design.md §4).",
+    )
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "auto",
+        description="Where the learner (networks, optimizers, updates) runs: 'cuda' (the "
+        "first GPU visible to the process, through RLlib's num_gpus_per_learner; in a sweep, "
+        "reserve one with resources_per_trial.gpus), 'cpu', or 'auto' (cuda if torch sees a "
+        "GPU, else cpu). Env runners always act on the CPU.",
+    )
+    compile: bool = Field(
+        False,
+        description="torch.compile (inductor) the update's loss functions, forward and "
+        "backward. Compiling runs during the first updates (tens of seconds to minutes, "
+        "inside the first training iteration's time; benchmarks/update_cost.py reports it "
+        "and the per-update gain, docs/throughput.md).",
+    )
     torch_threads: PositiveInt = Field(
         1,
         description="torch intra-op threads per process. One is fastest for these "
@@ -363,6 +385,15 @@ class Experiment(StrictModel):
                 f"stop.env_steps ({self.stop.env_steps}) is below "
                 f"protocol.learning_starts ({self.protocol.learning_starts}): the run "
                 "would never update"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _architecture_fits_method(self) -> "Experiment":
+        if self.sac.architecture == "vanilla" and self.method != "sac":
+            raise ValueError(
+                f"sac.architecture: 'vanilla' is for method sac only (method {self.method!r} "
+                "builds on the shared encoder); allowed: shared_encoder"
             )
         return self
 
