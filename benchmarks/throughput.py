@@ -158,7 +158,7 @@ def measure(path: str, case: str, method: str, token_size: int, steps: int,
         # window (ray/_private/node.py); nothing was measured yet, so start the worker again.
         if "timed out during startup" not in proc.stderr:
             break
-    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     if proc.returncode != 0 or not lines:
         sys.exit(f"{path} worker ({method}) failed:\n{proc.stderr[-4000:]}")
     result = json.loads(lines[-1][len("RESULT "):])

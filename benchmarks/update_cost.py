@@ -13,7 +13,6 @@ encoders D -> 256 -> d, heads 256 x 256, self-attention fusion over tokens of 8 
   once, then a separate L_rec step runs it on s again, with its own backward.
 * ``sac_lle``: ``sac_update`` with the LLE optimizer: one LLE-encoder forward per input,
   critic loss and L_rec in one backward.
-* ``sac_lle_batched``: plus the encoders as one batched computation (``parallel_mlps``).
 * ``sac_compiled`` / ``sac_lle_compiled``: ``torch.compile`` of the loss functions
   (``sac.compile``); the first update's compile time is reported separately.
 
@@ -69,8 +68,7 @@ from rllib_models.sac_update import (  # noqa: E402
 
 #: obs dim, action dim, batch of the throughput cases (docs/throughput.md).
 CASES = {"pendulum": (3, 1, 256), "halfcheetah": (17, 6, 256), "lift": (60, 7, 128)}
-VARIANTS = ("sac", "sac_lle_separate", "sac_lle", "sac_lle_batched", "sac_compiled",
-            "sac_lle_compiled")
+VARIANTS = ("sac", "sac_lle_separate", "sac_lle", "sac_compiled", "sac_lle_compiled")
 
 
 def separate_steps_update(module, optimizers: SACOptimizers, lle_optimizer, hp, counters,
@@ -135,8 +133,7 @@ def build(variant: str, obs_dim: int, action_dim: int, token_size: int = 8, seed
     if variant.startswith("sac_lle"):
         module = SACLLERLModule(observation_space=space, action_space=action_space,
                                 inference_only=False, model_config={
-                                    "fusion": "self_attention", "token_size": token_size,
-                                    "batched_encoders": variant == "sac_lle_batched"})
+                                    "fusion": "self_attention", "token_size": token_size})
     else:
         module = SACBackboneRLModule(observation_space=space, action_space=action_space,
                                      inference_only=False, model_config={})
@@ -218,7 +215,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--case", choices=sorted(CASES), default="halfcheetah")
     parser.add_argument("--variants", nargs="+", choices=VARIANTS,
-                        default=["sac", "sac_lle_separate", "sac_lle", "sac_lle_batched"])
+                        default=["sac", "sac_lle_separate", "sac_lle"])
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--updates", type=int, default=40, help="updates per variant per round")
     parser.add_argument("--token-size", type=int, default=8)

@@ -21,12 +21,7 @@ import torch
 from torch import nn
 
 from rllib_models.fusion import SelfAttentionFusion, make_fusion
-from rllib_models.sac_module import (
-    DEFAULT_MODEL_CONFIG,
-    SACBackboneRLModule,
-    mlp,
-    parallel_mlps,
-)
+from rllib_models.sac_module import DEFAULT_MODEL_CONFIG, SACBackboneRLModule, mlp
 
 DEFAULT_LLE_MODEL_CONFIG: dict[str, Any] = {
     **DEFAULT_MODEL_CONFIG,
@@ -35,7 +30,6 @@ DEFAULT_LLE_MODEL_CONFIG: dict[str, Any] = {
     "token_size": 1,
     "token_embed_dim": 16,
     "joint": False,
-    "batched_encoders": False,
 }
 
 
@@ -44,7 +38,6 @@ class SACLLERLModule(SACBackboneRLModule):
         cfg = {**DEFAULT_LLE_MODEL_CONFIG, **cfg}
         d = int(cfg["feature_dim"])
         self.joint = bool(cfg["joint"])
-        self.batched_encoders = bool(cfg["batched_encoders"])
         self.lle_feature_dim = d
         self.encoder = mlp(self.obs_dim, list(cfg["encoder_hidden"]), d)
         if not self.inference_only:
@@ -54,8 +47,6 @@ class SACLLERLModule(SACBackboneRLModule):
             return d
         self.fusion_kind = str(cfg["fusion"])
         self.lle_encoder = mlp(self.obs_dim, list(cfg["lle_encoder_hidden"]), d)
-        if self.batched_encoders and list(cfg["lle_encoder_hidden"]) != list(cfg["encoder_hidden"]):
-            raise ValueError("batched_encoders needs lle_encoder_hidden == encoder_hidden")
         self.fusion = make_fusion(
             self.fusion_kind, 2 * d,
             token_size=int(cfg["token_size"]), embed_dim=int(cfg["token_embed_dim"]),
@@ -89,7 +80,7 @@ class SACLLERLModule(SACBackboneRLModule):
         encoder is shared with SAC, so there is no separate branch (None)."""
         if self.joint:
             return self.encoder(obs), None
-        z_rew, z_lle = self._encode(obs, [self.encoder, self.lle_encoder])
+        z_rew, z_lle = self.encoder(obs), self.lle_encoder(obs)
         return self.fusion(torch.cat([z_rew, z_lle.detach()], dim=-1)), z_lle
 
     @torch.no_grad()
@@ -98,15 +89,10 @@ class SACLLERLModule(SACBackboneRLModule):
         LLE encoder, docs/design.md §4)."""
         if self.joint:
             return self.encoder(next_obs), self.target_encoder(next_obs)
-        z_rew, z_lle, z_target = self._encode(
-            next_obs, [self.encoder, self.lle_encoder, self.target_encoder])
+        z_lle = self.lle_encoder(next_obs)
+        z_rew, z_target = self.encoder(next_obs), self.target_encoder(next_obs)
         return (self.fusion(torch.cat([z_rew, z_lle], dim=-1)),
                 self.target_fusion(torch.cat([z_target, z_lle], dim=-1)))
-
-    def _encode(self, obs: torch.Tensor, encoders: list[nn.Module]) -> list[torch.Tensor]:
-        if self.batched_encoders:
-            return parallel_mlps(encoders, obs)
-        return [encoder(obs) for encoder in encoders]
 
     def lle_parameters(self) -> list[nn.Parameter]:
         """What the LLE optimizer trains: the LLE encoder (the shared one if joint) and A."""

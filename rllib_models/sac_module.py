@@ -55,27 +55,6 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def parallel_mlps(mlps: list[nn.Sequential], x: torch.Tensor) -> list[torch.Tensor]:
-    """``[mlp(x) for mlp in mlps]`` as one batched computation, for MLPs of one shape made by
-    :func:`mlp` (issue 13: SAC-LLE runs two or three same-shaped encoders on one input).
-
-    The first layers share the input: one matmul with the concatenated weights; deeper layers
-    are one ``baddbmm`` over the stacked weights. Every parameter stays its own tensor (each
-    has its own optimizer), so the concatenation / stacking is redone per call and gradients
-    flow back through it. x [B, D] -> n tensors [B, out].
-    """
-    layers = [[m for m in net if isinstance(m, nn.Linear)] for net in mlps]
-    first = [ls[0] for ls in layers]
-    h = torch.nn.functional.linear(x, torch.cat([l.weight for l in first]),
-                                   torch.cat([l.bias for l in first]))
-    h = h.view(x.shape[0], len(mlps), -1).transpose(0, 1)  # [n, B, H]
-    for depth in range(1, len(layers[0])):
-        weight = torch.stack([ls[depth].weight for ls in layers])  # [n, out, in]
-        bias = torch.stack([ls[depth].bias for ls in layers])  # [n, out]
-        h = torch.baddbmm(bias[:, None, :], torch.relu(h), weight.transpose(1, 2))
-    return list(h.unbind(0))
-
-
 class SquashedGaussian(TorchSquashedGaussian):
     """RLlib's tanh-Gaussian over [-1, 1], with a correct deterministic action.
 

@@ -450,7 +450,7 @@ def _run_sequence(losses, **kw):
     seq = iter(losses)
     steps: list[float] = []
     info = minimize_with_early_stopping(
-        lambda: torch.tensor(next(seq), dtype=torch.float64), lambda l: steps.append(float(l)), **kw)
+        lambda: torch.tensor(next(seq), dtype=torch.float64), lambda loss: steps.append(float(loss)), **kw)
     return info, steps
 
 

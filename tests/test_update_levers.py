@@ -1,6 +1,6 @@
 """Issue 13's update levers compute what the plain update computed: one LLE-encoder forward
 shared by the critic input and L_rec, one backward over losses with disjoint parameter sets,
-the encoders as one batched computation, and the compiled loss functions."""
+and the compiled loss functions."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ import torch
 
 from benchmarks.update_cost import separate_steps_update
 from rllib_models.sac_lle_module import SACLLERLModule
-from rllib_models.sac_module import mlp, parallel_mlps
 from rllib_models.sac_update import (
     SACCounters,
     SACHyperparameters,
@@ -56,9 +55,9 @@ def assert_states_close(got_state: dict, expected_state: dict, rtol: float, atol
                         key_bias_atol: float = 1e-3) -> None:
     """Every tensor of two state dicts equal to tolerance. The attention's key bias has an
     identically zero gradient (softmax is invariant to a constant added to a query's scores),
-    so Adam turns float noise of a different summation order (a batched GEMM, inductor's
-    kernels) into normalised steps of either sign there (Adam moves a parameter by at most
-    about lr per update): that slice gets ``key_bias_atol`` instead."""
+    so Adam turns float noise of a different summation order (inductor's kernels, the fused
+    update's one backward) into normalised steps of either sign there (Adam moves a parameter
+    by at most about lr per update): that slice gets ``key_bias_atol`` instead."""
     for key, value in expected_state.items():
         got = got_state[key]
         if key.endswith("qkv.bias"):
@@ -73,16 +72,14 @@ HP = SACHyperparameters(gamma=0.99, tau=0.1, policy_frequency=2, target_network_
                         target_entropy=-2.0, autotune_alpha=True, lambda_rec=1.0)
 
 
-@pytest.mark.parametrize("batched", [False, True])
 @pytest.mark.parametrize("lambda_rec", [1.0, 0.0])
-def test_one_forward_one_backward_equals_the_separate_steps(batched, lambda_rec):
+def test_one_forward_one_backward_equals_the_separate_steps(lambda_rec):
     """Six updates (three actor periods, three Polyak steps) from one state and RNG: the fused
     update (``sac_update`` with the LLE optimizer) leaves every parameter and every Adam
     moment where the separate critic step + L_rec step (the update before issue 13) does."""
     hp = SACHyperparameters(**{**vars(HP), "lambda_rec": lambda_rec})
     reference = make_module()
     fused = copy.deepcopy(reference)
-    fused.batched_encoders = batched
     ref_opt, ref_lle = optimizers_for(reference)
     fused_opt, fused_lle = optimizers_for(fused)
     fused_opt.lle = fused_lle
@@ -122,26 +119,6 @@ def test_non_finite_reconstruction_skips_only_the_lle_step():
     assert "critic_loss" in stats and "lle_rec_loss" not in stats
     assert all(torch.equal(a, b) for a, b in zip(lle_before, module.lle_parameters()))
     assert not all(torch.equal(a, b) for a, b in zip(q_before, module.q1.parameters()))
-
-
-@pytest.mark.parametrize(("n", "hidden"), [(2, [16]), (3, [16]), (3, [16, 12])])
-def test_parallel_mlps_equal_the_separate_networks_in_value_and_gradient(n, hidden):
-    torch.manual_seed(1)
-    nets = [mlp(7, hidden, 5) for _ in range(n)]
-    x = torch.randn(11, 7)
-    weights = torch.randn(n, 11, 5)
-    separate = [net(x) for net in nets]
-    sum(((w * out).sum() for w, out in zip(weights, separate))).backward()
-    grads = [[p.grad.clone() for p in net.parameters()] for net in nets]
-    for net in nets:
-        net.zero_grad()
-    batched = parallel_mlps(nets, x)
-    sum(((w * out).sum() for w, out in zip(weights, batched))).backward()
-    for out_b, out_s in zip(batched, separate):
-        torch.testing.assert_close(out_b, out_s, rtol=1e-5, atol=1e-6)
-    for net, expected in zip(nets, grads):
-        for p, g in zip(net.parameters(), expected):
-            torch.testing.assert_close(p.grad, g, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.integration
