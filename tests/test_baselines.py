@@ -318,8 +318,10 @@ def test_schema_knows_the_baselines_and_rejects_bad_names_and_settings():
         assert ": sac.auxiliary.spr_target_tau: " in error
     (error,) = errors(method="sac_spr", sac={"auxiliary": {"spr_tau": 0.1}})
     assert ": sac.auxiliary.spr_tau: " in error
-    assert parse_config({**base, "method": "sac_spr",
+    edge = parse_config({**base, "method": "sac_spr",
                          "sac": {"auxiliary": {"weight": 0, "spr_target_tau": 1}}})
+    assert isinstance(edge, Experiment)  # the closed ends of both ranges are allowed
+    assert (edge.sac.auxiliary.weight, edge.sac.auxiliary.spr_target_tau) == (0.0, 1.0)
 
 
 # ---- end to end --------------------------------------------------------------------------
@@ -354,4 +356,5 @@ def test_baseline_trains_end_to_end_and_logs_its_aux_metric(method, ray_local, m
         history = client.get_metric_history(result.run_id, name)
         assert history and all(math.isfinite(m.value) for m in history), name
         assert history[-1].step >= 400
-    assert client.get_metric_history(result.run_id, "learner/critic_loss")
+    critic = client.get_metric_history(result.run_id, "learner/critic_loss")
+    assert len(critic) >= 1 and all(math.isfinite(m.value) and m.value >= 0 for m in critic)

@@ -3,6 +3,7 @@ errors must name the field (and file and line) before anything expensive starts.
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import textwrap
@@ -19,6 +20,7 @@ from lle_service.config import (
     apply_overrides,
     load_config,
     parse_config,
+    sweep_axes,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,9 +75,15 @@ def test_protocol_preset_as_plain_string(tmp_path):
 
 def test_every_shipped_config_validates():
     files = sorted((REPO / "tune_configs").glob("*.yaml"))
-    assert files, "tune_configs/ must ship at least the quick start"
+    assert {"quickstart.yaml", "quickstart_sweep.yaml"} <= {p.name for p in files}
     for path in files:
-        load_config(path)
+        config = load_config(path)
+        if isinstance(config, Sweep):
+            # Every grid point is a valid experiment, one per combination of the axes.
+            axes = sweep_axes(config)
+            assert len(config.expand()) == math.prod(len(values) for _, values in axes), path
+        else:
+            assert isinstance(config, Experiment), path
 
 
 @pytest.mark.parametrize(
@@ -220,7 +228,8 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 def test_cli_validate_ok_and_bad(tmp_path):
     ok = run_cli("validate", str(REPO / "tune_configs" / "quickstart.yaml"))
     assert ok.returncode == 0, ok.stderr
-    assert "OK" in ok.stdout
+    assert ok.stdout.strip() == (f"OK {REPO / 'tune_configs' / 'quickstart.yaml'}: experiment "
+                                 "Pendulum-v1-sac-s0 (10,000 env steps, protocol default)")
     bad = write(tmp_path, "env: Pendulum-v1\nmethod: sac\nstop: {env_steps: -1}\n")
     res = run_cli("validate", str(bad))
     assert res.returncode == 1

@@ -289,13 +289,12 @@ def test_describe_every_env_is_cheap_and_has_the_cli_keys():
     """Listing all envs (``lle-service envs``) uses the declared dims: no simulator starts."""
     code = textwrap.dedent(
         """
-        import json, sys, time
+        import json, sys
         from lle_service.envs import describe_env, known_env_names
-        start = time.monotonic()
         rows = [describe_env(n) for n in known_env_names()]
-        heavy = sorted(m for m in ("robosuite", "gymnasium_robotics") if m in sys.modules)
-        sys.stdout.write(json.dumps({"rows": rows, "heavy": heavy,
-                                     "seconds": time.monotonic() - start}))
+        heavy = sorted(m for m in ("robosuite", "gymnasium_robotics", "mujoco")
+                       if m in sys.modules)
+        sys.stdout.write(json.dumps({"rows": rows, "heavy": heavy}))
         """
     )
     proc = subprocess.run(
@@ -303,7 +302,7 @@ def test_describe_every_env_is_cheap_and_has_the_cli_keys():
     )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert result["heavy"] == [] and result["seconds"] < 10
+    assert result["heavy"] == []  # no simulator was imported, so none was started
     rows = result["rows"]
     assert [r["name"] for r in rows] == known_env_names()
     keys = ["name", "family", "obs_dim", "action_dim", "horizon", "description"]

@@ -280,7 +280,7 @@ def test_lle_update_from_episodes_through_the_learner_pipeline(ray_local):
 
 
 @pytest.mark.integration
-def test_sac_lle_training_logs_lle_metrics_and_checkpoint_restores_lle_optimizer(
+def test_sac_lle_training_logs_lle_metrics_and_its_checkpoint_feeds_attention(
         ray_local, mlflow_server, in_tmp_cwd):
     from mlflow.tracking import MlflowClient
 

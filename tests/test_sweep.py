@@ -237,7 +237,18 @@ def test_sweep_runs_four_trials_with_one_tagged_mlflow_run_each(
         resolved = yaml.safe_load(Path(client.download_artifacts(
             run.info.run_id, "config/resolved.yaml")).read_text())
         assert resolved["tracking"]["experiment"] == "test-sweep-4"
-    # The Tune experiment holds the sweep's record and a checkpoint per trial.
+    # The Tune experiment holds the sweep's record and, in each trial's own folder, the
+    # checkpoint of its last iteration (one folder per trial id, none without one).
     exp_dir = in_tmp_cwd / "tune" / result.sweep_id
     assert (exp_dir / "lle_sweep.json").exists()
-    assert len(list(exp_dir.glob("*/checkpoint_*"))) >= 4
+    folders = [d for d in exp_dir.iterdir() if d.is_dir()]
+    trial_dirs = {t["trial_id"]: [d for d in folders if d.name.endswith("_" + t["trial_id"])]
+                  for t in result.trials}
+    assert all(len(found) == 1 for found in trial_dirs.values()), trial_dirs
+    trial_dirs = {trial_id: found[0] for trial_id, found in trial_dirs.items()}
+    for trial_id, folder in trial_dirs.items():
+        checkpoints = sorted(folder.glob("checkpoint_*"))
+        assert checkpoints, f"trial {trial_id} has no checkpoint"
+        state = json.loads((checkpoints[-1] / "trial_state.json").read_text())
+        assert state["trial_id"] == trial_id
+        assert state["loop"]["steps"] >= 400  # the final checkpoint, after the last step
