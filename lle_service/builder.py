@@ -24,16 +24,30 @@ RLLIB_ENV_NAME = "lle_service_env"
 SUCCESS_RATE = "success_rate"
 
 
-class _DropNewApiStackNotice(logging.Filter):
-    """RLlib 2.60 warns on every config validation that the new API stack (the default,
-    and what we use on purpose) is in use; that is noise in every run's log."""
+class _DropMessages(logging.Filter):
+    """Drops log records containing any of ``needles``: notices RLlib prints for every run
+    that say nothing about it."""
+
+    def __init__(self, *needles: str):
+        super().__init__()
+        self.needles = needles
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return "on the new API stack" not in record.getMessage()
+        message = record.getMessage()
+        return not any(needle in message for needle in self.needles)
 
 
+# RLlib 2.60 warns on every config validation that the new API stack (the default, and
+# what we use on purpose) is in use.
 for _name in ("ray.rllib.algorithms.algorithm_config", "ray.rllib.algorithms.sac.sac"):
-    logging.getLogger(_name).addFilter(_DropNewApiStackNotice())
+    logging.getLogger(_name).addFilter(_DropMessages("on the new API stack"))
+# RLlib 2.60's own RLModule.__init__ builds its deprecated RLModuleConfig for every module
+# (ray/rllib/core/rl_module/rl_module.py:463), however the module is constructed: ours are
+# built with the current signature (RLModuleSpec.build: observation_space=, action_space=,
+# inference_only=, model_config=), so the "RLModule(config=...) has been deprecated" warning
+# it then prints once per process is about RLlib's code, not ours.
+logging.getLogger("ray._common.deprecation").addFilter(
+    _DropMessages("RLModule(config=[RLModuleConfig object])"))
 
 
 def rllib_env_creator(env_config: dict[str, Any]):
@@ -165,7 +179,9 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
             on_environment_created=_on_environment_created,
             on_episode_end=_on_episode_end,
         )
-        .debugging(seed=experiment.seed, log_level="ERROR")
+        # log_sys_usage: Tune's per-process CPU/GPU monitor thread (it asks for GPUtil, which
+        # we do not install); the runs log their own throughput.
+        .debugging(seed=experiment.seed, log_level="ERROR", log_sys_usage=False)
     )
     config.torch_threads = sac.torch_threads  # read by _on_environment_created
     # One training_step() call per iteration's worth of cycles (metrics reduced once).

@@ -10,6 +10,7 @@ in MLflow's own environment variables (MLFLOW_TRACKING_TOKEN) and are never read
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import platform
@@ -24,6 +25,11 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from lle_service import __version__
+
+# MLflow logs the creation and migration of a SQLite store at INFO ("Creating initial
+# MLflow database tables...", alembic's "Context impl SQLiteImpl"): noise on every first run.
+for _name in ("mlflow.store.db.utils", "alembic.runtime.migration"):
+    logging.getLogger(_name).setLevel(logging.WARNING)
 
 DEFAULT_DB = "mlflow.db"
 DEFAULT_ARTIFACT_DIR = "mlartifacts"
@@ -118,7 +124,9 @@ class RunTracker:
         self.client.log_text(self.run_id, resolved_yaml, "config/resolved.yaml")
 
     def _experiment_id(self, name: str) -> str:
-        return ensure_experiment(self.client, name)
+        return ensure_experiment(self.client, name, description=(
+            "Training runs of lle-service (one run per `lle-service train` or sweep trial); "
+            "compare them with Group by -> method, or with `lle-service report`."))
 
     @classmethod
     def attach(cls, *, uri: str, run_id: str) -> "RunTracker":
@@ -175,20 +183,28 @@ class RunTracker:
         self.client.set_terminated(self.run_id, status=status)
 
 
-def ensure_experiment(client: MlflowClient, name: str) -> str:
-    """The id of MLflow experiment ``name``, created if missing. With a local SQLite store
-    its artifacts go to ./mlartifacts of the working directory (not ./mlruns)."""
+#: The experiment tag MLflow's UI shows as the experiment's description.
+DESCRIPTION_TAG = "mlflow.note.content"
+
+
+def ensure_experiment(client: MlflowClient, name: str, description: str | None = None) -> str:
+    """The id of MLflow experiment ``name``, created if missing, with ``description`` as its
+    description if it has none yet. With a local SQLite store its artifacts go to
+    ./mlartifacts of the working directory (not ./mlruns)."""
     existing = client.get_experiment_by_name(name)
-    if existing is not None:
-        return existing.experiment_id
-    artifact_location = None
-    if client.tracking_uri.startswith("sqlite:"):
-        artifact_location = (Path.cwd() / DEFAULT_ARTIFACT_DIR).resolve().as_uri()
-    try:
-        return client.create_experiment(name, artifact_location=artifact_location)
-    except mlflow.exceptions.MlflowException:
-        # Created concurrently by another run of the same sweep.
-        return client.get_experiment_by_name(name).experiment_id
+    if existing is None:
+        artifact_location = None
+        if client.tracking_uri.startswith("sqlite:"):
+            artifact_location = (Path.cwd() / DEFAULT_ARTIFACT_DIR).resolve().as_uri()
+        try:
+            experiment_id = client.create_experiment(name, artifact_location=artifact_location)
+        except mlflow.exceptions.MlflowException:
+            # Created concurrently by another run of the same sweep.
+            experiment_id = client.get_experiment_by_name(name).experiment_id
+        existing = client.get_experiment(experiment_id)
+    if description and not existing.tags.get(DESCRIPTION_TAG):
+        client.set_experiment_tag(existing.experiment_id, DESCRIPTION_TAG, description)
+    return existing.experiment_id
 
 
 def log_artifacts_to_run(

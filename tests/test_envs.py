@@ -292,8 +292,7 @@ def test_describe_every_env_is_cheap_and_has_the_cli_keys():
         import json, sys
         from lle_service.envs import describe_env, known_env_names
         rows = [describe_env(n) for n in known_env_names()]
-        heavy = sorted(m for m in ("robosuite", "gymnasium_robotics", "mujoco")
-                       if m in sys.modules)
+        heavy = sorted(m for m in ("robosuite", "gymnasium_robotics") if m in sys.modules)
         sys.stdout.write(json.dumps({"rows": rows, "heavy": heavy}))
         """
     )

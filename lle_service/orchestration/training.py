@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from lle_service.checkpoints import write_checkpoint_metadata
-from lle_service.config import Experiment
+from lle_service.config import METHODS, Experiment
 from lle_service.rollout import rollout
 from lle_service.tracking import RunTracker, redact_uri, resolve_tracking_uri
 
@@ -249,8 +249,18 @@ def run_tags(experiment: Experiment, uri: str) -> dict[str, str]:
 
 
 def run_params(experiment: Experiment) -> dict[str, Any]:
-    """The params of a training run: the resolved config (without the tracking URI)."""
-    return experiment.model_dump(mode="json", exclude={"tracking": {"uri"}})
+    """The params of a training run: the resolved config, without what is not a
+    hyperparameter of the run (the tracking URI and run name: the run's own attributes) and
+    without sections its method does not read (``lle`` for methods without the LLE branch,
+    ``sac.auxiliary`` for methods without an auxiliary loss), so MLflow's params and its
+    parallel-coordinates view show what the run actually used."""
+    method = METHODS[experiment.method]
+    exclude: dict[str, Any] = {"tracking": {"uri", "run_name"}}
+    if not method.uses_lle:
+        exclude["lle"] = True
+    if not method.auxiliary:
+        exclude["sac"] = {"auxiliary"}
+    return experiment.model_dump(mode="json", exclude=exclude)
 
 
 def train(

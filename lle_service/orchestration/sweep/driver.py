@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,12 +93,14 @@ def run_sweep(
         uri = _absolute_tracking_uri(resolve_tracking_uri(tracking_uri, base_tracking.get("uri")))
 
     init_ray(ray_address)
+    os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"  # see tune_callbacks
     from mlflow.tracking import MlflowClient
     from ray import tune
 
     tracked = any(s["experiment"]["tracking"]["enabled"] for s in specs)
     if tracked:  # created here, so a local store's artifacts land in *this* cwd
-        ensure_experiment(MlflowClient(tracking_uri=uri), sweep.name)
+        ensure_experiment(MlflowClient(tracking_uri=uri), sweep.name,
+                          description=sweep_description(sweep, len(specs)))
     if not resume:
         write_sweep_record(root, sweep_id, {
             "sweep_id": sweep_id, "name": sweep.name, "digest": digest,
@@ -120,7 +123,7 @@ def run_sweep(
             experiment_path, trainable=trainable, resume_unfinished=True,
             resume_errored=True, restart_errored=False,
         )
-        _restore_callbacks(tuner, [callback])
+        _restore_callbacks(tuner, tune_callbacks(callback))
     else:
         axes = sweep_axes(sweep)
         # A grid_search per axis: Tune's product of them is exactly the expanded grid
@@ -147,7 +150,7 @@ def run_sweep(
                 failure_config=tune.FailureConfig(max_failures=sweep.max_failures),
                 checkpoint_config=tune.CheckpointConfig(
                     num_to_keep=sweep.checkpoint.num_to_keep),
-                callbacks=[callback],
+                callbacks=tune_callbacks(callback),
                 verbose=1,  # the status table; no per-trial config/result dumps
             ),
         )
@@ -177,6 +180,28 @@ def _finite(value: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return round(value, 2) if math.isfinite(value) else None
+
+
+def sweep_description(sweep: Sweep, num_trials: int) -> str:
+    """The MLflow experiment description of a sweep: what it varies, over which base."""
+    axes = ", ".join(f"{path} ({len(values)})" for path, values in sweep_axes(sweep)) or "none"
+    env = sweep.base.get("env")
+    env = env.get("name") if isinstance(env, dict) else env
+    return (f"lle-service sweep '{sweep.name}': {num_trials} trial(s), one run each, tagged "
+            f"sweep_id, trial_id, env, method, seed. Grid axes: {axes}. Base env: "
+            f"{env or 'set by the grid'}; base method: {sweep.base.get('method', 'set by the grid')}. "
+            "Compare with Group by -> method (chart view), or `lle-service report "
+            f"--experiment {sweep.name}`.")
+
+
+def tune_callbacks(status: Any) -> list[Any]:
+    """Our MLflow status callback plus Tune's JSON and CSV result loggers, without its
+    TensorBoard logger: the driver then prints no "visualize with TensorBoard" hint for a
+    TensorBoard that is not installed (MLflow is where runs are compared). Tune adds its
+    loggers itself unless TUNE_DISABLE_AUTO_CALLBACK_LOGGERS is set (run_sweep sets it)."""
+    from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
+
+    return [status, JsonLoggerCallback(), CSVLoggerCallback()]
 
 
 def _restore_callbacks(tuner: Any, callbacks: list[Any]) -> None:

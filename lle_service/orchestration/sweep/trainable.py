@@ -81,6 +81,18 @@ def describe_error(err: BaseException) -> str:
     return " <- ".join(parts)[:5000]
 
 
+#: Loggers of Ray Train / Tune whose INFO lines a trial prints on every iteration or at every
+#: start ("Checkpoint successfully created at ...", "Trainable.setup took N seconds ..."):
+#: the trial reports its progress to the driver's status table and MLflow already.
+_CHATTY_LOGGERS = ("ray.train._internal.storage", "ray.tune.trainable.trainable")
+
+
+def quiet_trial_logs() -> None:
+    """Raise Ray's chatty per-iteration loggers to WARNING in this trial process."""
+    for name in _CHATTY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
 def sweep_trainable(config: dict[str, Any]) -> None:
     """One trial: train the grid point of ``config``, restoring from the trial's
     Tune checkpoint if there is one, and report results and checkpoints to Tune."""
@@ -92,6 +104,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     from lle_service.orchestration.training import LoopState, TrainingLoop
     from lle_service.tracking import redact_uri
 
+    quiet_trial_logs()
     meta = config["sweep"]
     _label, experiment = trial_experiment(config)
     trial_id = tune.get_context().get_trial_id()
