@@ -104,11 +104,11 @@ def test_registry_contents_and_specs():
         for field_name, field in model.model_fields.items():
             assert field.description, f"{name}: option {field_name!r} is undocumented"
         if spec.family == "gymnasium":
-            assert spec.default_horizon is None
-            assert spec.obs_dim is None  # cheap to build: described by construction
+            assert spec.default_horizon == gym.spec(name).max_episode_steps
         else:
             assert spec.default_horizon == {"robosuite": 1000, "dexgym": 75}[spec.family]
-            assert spec.obs_dim is not None and spec.action_dim is not None
+        # Declared for every built-in env: validation sizes the replay buffer without one.
+        assert spec.obs_dim is not None and spec.action_dim is not None
     lift_fields = get_env_spec("Lift").options_model.model_fields
     assert {"robot", "obs_keys", "reward_shaping", "control_freq"} <= set(lift_fields)
     defaults = get_env_spec("Lift").options_model()
@@ -258,6 +258,19 @@ def test_gymnasium_default_horizon_is_registered_time_limit():
         assert terminated is False
         assert truncated is (t == 200)
     env.close()
+
+
+@pytest.mark.parametrize("name", GYM_ENVS)
+def test_gymnasium_declared_dims_and_horizon_match_the_built_env(name):
+    spec = get_env_spec(name)
+    env = make_env(name, seed=0)
+    try:
+        assert (spec.obs_dim, spec.action_dim) == (env.observation_space.shape[0],
+                                                    env.action_space.shape[0])
+        assert len(env.observation_space.shape) == len(env.action_space.shape) == 1
+        assert spec.default_horizon == env.horizon == gym.spec(name).max_episode_steps
+    finally:
+        env.close()
 
 
 @pytest.mark.parametrize("name", ["Pendulum-v1", "HalfCheetah-v5"])

@@ -23,11 +23,17 @@ from .gymnasium_envs import GymnasiumOptions, make_gymnasium_env
 from .robosuite_envs import ROBOSUITE_DEFAULT_HORIZON, RobosuiteOptions, make_robosuite_env
 from .spec import EnvSpec, UnknownEnvironmentError
 
-# Gymnasium smoke environments (docs/design.md §6): (registered gymnasium id, description).
-_GYMNASIUM_ENVS: tuple[tuple[str, str], ...] = (
-    ("Pendulum-v1", "Classic-control pendulum swing-up; 3-d obs, 1-d torque, 200 steps."),
-    ("InvertedPendulum-v5", "MuJoCo cart-pole balance; 4-d obs, 1-d force, 1000 steps."),
-    ("HalfCheetah-v5", "MuJoCo planar cheetah running; 17-d obs, 6-d torques, 1000 steps."),
+# Gymnasium smoke environments (docs/design.md §6): (registered gymnasium id, description,
+# (obs dim, action dim), registered TimeLimit). Declared so that config validation (replay
+# buffer size, temporal window vs episode length; issue 12) and `lle-service envs` build no
+# env; tests/test_envs.py checks each against `gymnasium.spec` and a constructed env.
+_GYMNASIUM_ENVS: tuple[tuple[str, str, tuple[int, int], int], ...] = (
+    ("Pendulum-v1", "Classic-control pendulum swing-up; 3-d obs, 1-d torque, 200 steps.",
+     (3, 1), 200),
+    ("InvertedPendulum-v5", "MuJoCo cart-pole balance; 4-d obs, 1-d force, 1000 steps.",
+     (4, 1), 1000),
+    ("HalfCheetah-v5", "MuJoCo planar cheetah running; 17-d obs, 6-d torques, 1000 steps.",
+     (17, 6), 1000),
 )
 
 # Robosuite tasks (docs/design.md §6), Panda, BASIC controller: (registry name = robosuite env name,
@@ -60,15 +66,17 @@ def register_env_spec(spec: EnvSpec) -> EnvSpec:
     return spec
 
 
-for _env_id, _description in _GYMNASIUM_ENVS:
+for _env_id, _description, (_obs_dim, _action_dim), _time_limit in _GYMNASIUM_ENVS:
     register_env_spec(
         EnvSpec(
             name=_env_id,
             family="gymnasium",
             options_model=GymnasiumOptions,
-            default_horizon=None,
+            default_horizon=_time_limit,  # = the registered TimeLimit: gym.make uses it as is
             description=_description,
             factory=functools.partial(make_gymnasium_env, _env_id),
+            obs_dim=_obs_dim,
+            action_dim=_action_dim,
         )
     )
 
@@ -139,7 +147,7 @@ def describe_env(
 
     Returns ``{"name", "family", "obs_dim", "action_dim", "horizon", "description"}``; ``horizon``
     is the effective one (the given one, else the env's default / registered TimeLimit). Envs
-    that declare their dims (robosuite, dexgym) are not built for their default options, so
+    that declare their dims (every built-in env) are not built for their default options, so
     listing all envs takes no simulator time; other options build the env.
     """
     spec = get_env_spec(name)

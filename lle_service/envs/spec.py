@@ -42,13 +42,16 @@ class EnvSpec:
         family: ``"gymnasium"``, ``"robosuite"`` or ``"dexgym"``.
         options_model: pydantic v2 model of the env's options (``extra="forbid"``, every field
             has a default and a description).
-        default_horizon: steps until ``truncated=True`` when no horizon is given; ``None`` means
-            "the env's own registered TimeLimit" (gymnasium envs).
+        default_horizon: steps until ``truncated=True`` when no horizon is given (gymnasium
+            envs: their registered TimeLimit); ``None`` means "unknown, the env's own" (a
+            plugin env may leave it so; config validation then cannot compare
+            ``lle.window`` with the episode length).
         description: one line for humans (CLI listings, reports).
         factory: builds the env; use :meth:`make` instead of calling it.
         obs_dim, action_dim: the flat observation and action sizes with the default options,
-            when declared (robosuite and dexgym tasks): listing every env then needs no
-            construction. ``tests/test_envs.py`` checks each against a constructed env.
+            when declared (every built-in env): listing every env and validating a config
+            (the replay buffer's size, issue 12) then need no construction.
+            ``tests/test_envs.py`` checks each against a constructed env.
     """
 
     name: str
