@@ -50,8 +50,8 @@ def _run_validate(args: argparse.Namespace) -> int:
     failed = False
     for path in args.configs:
         try:
-            config = load_config(path)
-            trials = None if isinstance(config, Experiment) else len(config.expand())
+            config = load_config(path)  # a sweep is expanded (and kept) here, once
+            trials = None if isinstance(config, Experiment) else len(config.grid_points())
         except ConfigError as err:
             failed = True
             print(f"INVALID {path}: {len(err.errors)} error(s)", file=sys.stderr)
@@ -67,7 +67,8 @@ def _run_validate(args: argparse.Namespace) -> int:
 
 
 def register_validate(p: argparse.ArgumentParser) -> None:
-    p.description = "Validate config files; exits 1 if any is invalid."
+    p.description = ("Validate config files completely (schema, grid, and whether this "
+                     "machine's memory holds the replay buffers); exits 1 if any is invalid.")
     p.add_argument("configs", nargs="+", metavar="CONFIG", help="YAML file(s)")
     p.set_defaults(func=_run_validate)
 

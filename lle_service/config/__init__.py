@@ -6,7 +6,10 @@ before Ray or MLflow start. The modules, bottom up:
 * ``methods``: the methods an experiment can name and what each changes;
 * ``schema``: the experiment models (every field documented in one place);
 * ``sweep``: the sweep model and its expansion into experiments;
-* ``errors``: ``ConfigError`` and the one-line error format;
+* ``errors``: ``ConfigError`` and the one-line error format (bounded, secrets scrubbed);
+* ``yaml_io``: reading a config file and its YAML as hostile input (kind, size, encoding,
+  depth, alias expansion, keys written twice);
+* ``resources``: whether this machine's memory can serve a config;
 * ``loading``: YAML files and ``--set`` overrides -> validated models.
 
 This package imports no torch, Ray, MLflow or matplotlib (``lle-service validate`` is fast).
@@ -33,6 +36,7 @@ from lle_service.config.schema import (
     TrackingSettings,
 )
 from lle_service.config.sweep import (
+    DEFAULT_MAX_TRIALS,
     VARIANTS_AXIS,
     Sweep,
     SweepCheckpointing,
@@ -43,6 +47,7 @@ from lle_service.config.sweep import (
 )
 
 __all__ = [
+    "DEFAULT_MAX_TRIALS",
     "METHODS",
     "PROTOCOL_PRESETS",
     "VARIANTS_AXIS",

@@ -1,31 +1,24 @@
 """Loading experiment and sweep files: YAML -> validated models, with every error reported
-as ``file:line: field.path: message`` before Ray or MLflow start; ``--set`` overrides."""
+as ``file:line: field.path: message`` before Ray or MLflow start; ``--set`` overrides.
+
+Order of the checks (issue 12): the file (``yaml_io``: kind, size, encoding), its YAML
+(depth, alias expansion, keys written twice), the schema (every field), a sweep's grid (its
+size against ``max_trials`` before expansion, then every grid point, once), and last what
+depends on the machine (``resources``: memory).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any, Union
 
-import yaml
 from pydantic import ValidationError
 
-from lle_service.config.errors import ConfigError, format_validation_error
+from lle_service.config.errors import ConfigError, field_part, format_validation_error
+from lle_service.config.resources import check_memory
 from lle_service.config.schema import Experiment
-from lle_service.config.sweep import Sweep, expand_sweep, set_path
-
-
-def _line_index(node: yaml.Node, path: tuple = ()) -> dict[tuple, int]:
-    """Map each key path of a composed YAML document to its 1-based line number."""
-    index = {path: node.start_mark.line + 1}
-    if isinstance(node, yaml.MappingNode):
-        for key_node, value_node in node.value:
-            key = path + (key_node.value,)
-            index.update(_line_index(value_node, key))
-            index[key] = key_node.start_mark.line + 1
-    elif isinstance(node, yaml.SequenceNode):
-        for i, item in enumerate(node.value):
-            index.update(_line_index(item, path + (str(i),)))
-    return index
+from lle_service.config.sweep import PathError, Sweep, set_path
+from lle_service.config.yaml_io import parse_yaml, parse_yaml_value, read_config_text
 
 
 def _is_sweep(data: dict[str, Any]) -> bool:
@@ -33,17 +26,25 @@ def _is_sweep(data: dict[str, Any]) -> bool:
 
 
 def parse_config(
-    data: Any, *, source: str = "<config>", lines: dict[tuple, int] | None = None
+    data: Any,
+    *,
+    source: str = "<config>",
+    lines: dict[tuple, int] | None = None,
+    check_resources: bool = True,
 ) -> Union[Experiment, Sweep]:
-    """Validate a parsed mapping as an experiment or (if it has base/grid) a sweep."""
+    """Validate a parsed mapping as an experiment or (if it has base/grid) a sweep, whose
+    grid is expanded and validated here, once; with ``check_resources``, also check that
+    this machine's memory can hold it."""
     if not isinstance(data, dict):
-        raise ConfigError([f"{source}: expected a mapping at the top level, got {type(data).__name__}"])
+        raise ConfigError([f"{source}: expected a mapping at the top level, got "
+                           f"{type(data).__name__}"])
     model = Sweep if _is_sweep(data) else Experiment
     try:
         config = model.model_validate(data)
     except ValidationError as err:
         errors = format_validation_error(err, source=source, lines=lines)
-        if model is Sweep and isinstance(data.get("base"), dict):
+        base_reported = any(e["loc"][:1] == ("base",) for e in err.errors())
+        if model is Sweep and isinstance(data.get("base"), dict) and not base_reported:
             # Also report the base experiment's own problems with their lines.
             try:
                 Experiment.model_validate(data["base"])
@@ -53,30 +54,22 @@ def parse_config(
                 )
         raise ConfigError(errors) from None
     if isinstance(config, Sweep):
-        _, errors = expand_sweep(config, source=source)
+        config.grid_points(source=source, lines=lines)  # ConfigError listing every problem
+    if check_resources:
+        errors = check_memory(config, source=source, lines=lines)
         if errors:
-            # Point at the grid line where we can; the message names the field.
             raise ConfigError(errors)
     return config
 
 
-def load_config(path: str | Path) -> Union[Experiment, Sweep]:
+def load_config(
+    path: str | Path, *, check_resources: bool = True
+) -> Union[Experiment, Sweep]:
     """Load and validate an experiment or sweep YAML file; raises ConfigError."""
-    path = Path(path)
     source = str(path)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise ConfigError([f"{source}: cannot read: {err.strerror}"]) from None
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f"{source}:{mark.line + 1}" if mark else source
-        raise ConfigError([f"{where}: invalid YAML: {getattr(err, 'problem', err)}"]) from None
-    lines = _line_index(node) if node is not None else {}
-    return parse_config(data, source=source, lines=lines)
+    text = read_config_text(path)
+    data, lines = parse_yaml(text, source)
+    return parse_config(data, source=source, lines=lines, check_resources=check_resources)
 
 
 def load_experiment(path: str | Path) -> Experiment:
@@ -86,15 +79,34 @@ def load_experiment(path: str | Path) -> Experiment:
     return config
 
 
-def apply_overrides(experiment: Experiment, overrides: list[str]) -> Experiment:
-    """Apply ``dotted.path=value`` overrides (values parsed as YAML) and re-validate."""
+def apply_overrides(
+    experiment: Experiment, overrides: list[str], *, check_resources: bool = True
+) -> Experiment:
+    """Apply ``dotted.path=value`` overrides (values parsed as YAML, with the file's limits)
+    and re-validate; every problem is one ``--set ...`` line of a ConfigError."""
     data = experiment.model_dump(mode="json")
+    errors = []
     for item in overrides:
-        if "=" not in item:
-            raise ConfigError([f"--set {item!r}: expected dotted.path=value"])
-        path, raw = item.split("=", 1)
-        set_path(data, path.strip(), yaml.safe_load(raw))
+        path, sep, raw = item.partition("=")
+        path = path.strip()
+        if not sep or not path:
+            errors.append(f"--set: expected dotted.path=value, e.g. stop.env_steps=2000 "
+                          f"(got {item[:80]!r})")
+            continue
+        try:
+            set_path(data, path, parse_yaml_value(raw, f"--set: {field_part(path)}"))
+        except ConfigError as err:
+            errors += err.errors
+        except PathError as err:
+            errors.append(f"--set: {field_part(path)}: {err}")
+    if errors:
+        raise ConfigError(errors)
     try:
-        return Experiment.model_validate(data)
+        config = Experiment.model_validate(data)
     except ValidationError as err:
         raise ConfigError(format_validation_error(err, source="--set")) from None
+    if check_resources:
+        errors = check_memory(config, source="--set")
+        if errors:
+            raise ConfigError(errors)
+    return config

@@ -13,7 +13,9 @@ docs/design.md "Protocols"); any field of a preset can be overridden::
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
+from urllib.parse import parse_qsl, urlsplit
 
 import yaml
 from pydantic import (
@@ -24,22 +26,52 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
+from lle_service.config.errors import SECRET_ERROR, field_error, scrub_secrets, short_repr
 from lle_service.config.methods import METHODS, known_methods
 from lle_service.envs import get_env_spec, known_env_names
 
 
 class StrictModel(BaseModel):
     """Base of every config model: unknown keys are errors, values are re-validated on
-    assignment, and field docs come from the ``description``s."""
+    assignment, every float must be finite (``inf`` / ``nan`` are errors everywhere, issue
+    12), and field docs come from the ``description``s."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 PositiveInt = Annotated[int, Field(gt=0)]
 NonNegativeInt = Annotated[int, Field(ge=0)]
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
+
+# Upper bounds (issue 12: a value no machine can serve is an error before anything starts;
+# each is stated in its field's description). Far above the paper's values (widths 256,
+# 500k env steps, 10 evaluation episodes), below what would exhaust a node or never end.
+MAX_WIDTH = 8_192  # network widths and feature sizes
+MAX_LAYERS = 16  # hidden layers per MLP
+MAX_ENV_STEPS = 10**10  # step budgets and every step count
+MAX_BATCH = 1 << 20  # minibatch sizes
+MAX_BUFFER = 10**9  # replay capacity (the machine's memory is checked on top)
+MAX_PROCESSES = 1_024  # env runners, envs per runner, threads
+MAX_EPISODES = 10_000  # evaluation episodes, averaging windows
+MAX_ITERATIONS = 1_000_000  # inner-loop iteration limits and update periods
+#: A seed as numpy's and gymnasium's seeding takes it: an int (never a bool or a float).
+Seed = Annotated[int, Field(strict=True, ge=0, le=2**32 - 1)]
+def _non_finite_path(value: Any, path: str = "") -> tuple[str, float] | None:
+    """The path and value of the first non-finite float inside ``value`` (nested dicts and
+    lists)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return path, value
+    items = value.items() if isinstance(value, dict) else (
+        enumerate(value) if isinstance(value, list) else ())
+    for key, item in items:
+        found = _non_finite_path(item, f"{path}.{key}" if path else str(key))
+        if found is not None:
+            return found
+    return None
+
 
 # --------------------------------------------------------------------------------------
 # Environment
@@ -66,13 +98,18 @@ class EnvSelection(StrictModel):
     def _known_name(cls, name: str) -> str:
         if name not in known_env_names():
             raise ValueError(
-                f"unknown environment {name!r}; known: {', '.join(known_env_names())}"
+                f"unknown environment {short_repr(name)}; known: {', '.join(known_env_names())}"
             )
         return name
 
     @model_validator(mode="after")
     def _valid_options(self) -> "EnvSelection":
         spec = get_env_spec(self.name)
+        bad = _non_finite_path(self.options)
+        if bad is not None:  # the env options models are not ours: finiteness checked here
+            path, value = bad
+            raise field_error(f"options.{path}", "Input should be a finite number", value,
+                              related=("options",))
         try:
             resolved = spec.options_model.model_validate(self.options)
         except ValidationError as err:
@@ -129,36 +166,52 @@ class Protocol(StrictModel):
     preset: Literal["robosuite", "default"] = Field(
         description="Base preset (DESIGN.md §5): 'robosuite' or 'default'."
     )
-    batch_size: PositiveInt = Field(description="SAC minibatch size.")
+    batch_size: PositiveInt = Field(
+        le=MAX_BATCH, description="SAC minibatch size (at most 2^20 and sac.buffer_size)."
+    )
     learning_starts: PositiveInt = Field(
-        description="Env steps of uniform-random actions before the first update."
+        le=MAX_ENV_STEPS,
+        description="Env steps of uniform-random actions before the first update (at most "
+        "10^10).",
     )
     train_every: PositiveInt = Field(
+        le=MAX_ENV_STEPS,
         description="Env steps collected between training phases (1 = update after "
         "every env step). Values > 1 at gradient_steps = train_every collect K steps "
-        "before K updates: faster, but the acting policy lags (not the default)."
+        "before K updates: faster, but the acting policy lags (not the default). At most "
+        "10^10."
     )
-    gradient_steps: PositiveInt = Field(description="Critic updates per training phase.")
-    actor_lr: PositiveFloat = Field(description="Adam learning rate of the actor.")
+    gradient_steps: PositiveInt = Field(
+        le=MAX_ITERATIONS, description="Critic updates per training phase (at most 10^6)."
+    )
+    actor_lr: PositiveFloat = Field(description="Adam learning rate of the actor (finite).")
     critic_lr: PositiveFloat = Field(
-        description="Adam learning rate of the critics and the shared reward encoder."
+        description="Adam learning rate of the critics and the shared reward encoder "
+        "(finite)."
     )
     alpha_lr: PositiveFloat = Field(
-        description="Adam learning rate of log(alpha) (CleanRL uses the Q lr)."
+        description="Adam learning rate of log(alpha) (CleanRL uses the Q lr; finite)."
     )
     policy_frequency: PositiveInt = Field(
+        le=MAX_ITERATIONS,
         description="Actor/alpha update period in critic updates. Every "
         "policy_frequency-th critic update is followed by policy_frequency actor and "
-        "alpha steps (CleanRL's delayed update with compensation)."
+        "alpha steps (CleanRL's delayed update with compensation). At most 10^6."
     )
     target_network_frequency: PositiveInt = Field(
+        le=MAX_ITERATIONS,
         description="Polyak-update the target encoder and critics every this many "
-        "critic updates."
+        "critic updates (at most 10^6)."
     )
-    lle_batch_size: PositiveInt = Field(description="States per LLE update.")
+    lle_batch_size: PositiveInt = Field(
+        le=MAX_BATCH,
+        description="States per LLE update (at most 2^20 and, for the LLE methods, "
+        "sac.buffer_size).",
+    )
     horizon: PositiveInt | None = Field(
+        le=MAX_ENV_STEPS,
         description="Episode length limit (truncation). null = the env's own default "
-        "(robosuite 1,000; gymnasium envs their registered limit)."
+        "(robosuite 1,000; gymnasium envs their registered limit). At most 10^10."
     )
 
     @model_validator(mode="before")
@@ -169,9 +222,9 @@ class Protocol(StrictModel):
         if not isinstance(data, dict):
             return data  # pydantic reports the type error
         preset = data.get("preset")
-        if preset not in PROTOCOL_PRESETS:
+        if not isinstance(preset, str) or preset not in PROTOCOL_PRESETS:
             raise ValueError(
-                f"preset: unknown protocol preset {preset!r}; allowed: "
+                f"preset: unknown protocol preset {short_repr(preset)}; allowed: "
                 f"{', '.join(PROTOCOL_PRESETS)}"
             )
         return {**PROTOCOL_PRESETS[preset], **data}
@@ -186,9 +239,11 @@ class AuxiliarySettings(StrictModel):
     """The auxiliary-loss baselines' settings (methods sac_recon, sac_next, ...)."""
 
     weight: NonNegativeFloat = Field(
-        1.0, description="Weight of the auxiliary loss in the critic loss."
+        1.0, description="Weight of the auxiliary loss in the critic loss (finite)."
     )
-    hidden: PositiveInt = Field(256, description="Width of the auxiliary networks' MLPs.")
+    hidden: PositiveInt = Field(
+        256, le=MAX_WIDTH, description="Width of the auxiliary networks' MLPs (at most 8,192)."
+    )
     spr_target_tau: float = Field(
         0.01, gt=0, le=1,
         description="sac_spr: EMA coefficient of the target encoder and projection, "
@@ -201,33 +256,54 @@ class SACSettings(StrictModel):
     """SAC hyperparameters shared by both protocols, the backbone's sizes, and how the
     run is laid out on Ray."""
 
-    gamma: float = Field(0.99, gt=0, le=1, description="Discount factor.")
-    tau: float = Field(0.005, gt=0, le=1, description="Polyak coefficient of the targets.")
-    buffer_size: PositiveInt = Field(1_000_000, description="Replay capacity in transitions.")
-    initial_alpha: PositiveFloat = Field(0.2, description="Initial entropy coefficient.")
+    gamma: float = Field(0.99, gt=0, lt=1, description="Discount factor, in (0, 1).")
+    tau: float = Field(
+        0.005, gt=0, le=1, description="Polyak coefficient of the targets, in (0, 1]."
+    )
+    buffer_size: PositiveInt = Field(
+        1_000_000, le=MAX_BUFFER,
+        description="Replay capacity in transitions (at most 10^9; validation also "
+        "checks that the buffer, (8 * obs_dim + 4 * action_dim + 38) bytes per transition, "
+        "fits the memory available, times max_concurrent_trials in a sweep).",
+    )
+    initial_alpha: PositiveFloat = Field(
+        0.2, description="Initial entropy coefficient (finite)."
+    )
     autotune_alpha: bool = Field(True, description="Learn alpha towards the target entropy.")
     target_entropy: float | Literal["auto"] = Field(
-        "auto", description="Target entropy; 'auto' = -action_dim."
+        "auto", description="Target entropy (a finite number); 'auto' = -action_dim."
     )
     feature_dim: PositiveInt = Field(
-        128, description="Width d of the reward encoder's output (paper: 128)."
+        128, le=MAX_WIDTH,
+        description="Width d of the reward encoder's output (paper: 128; at most 8,192).",
     )
-    encoder_hidden: list[PositiveInt] = Field(
-        [256], description="Hidden widths of the reward encoder D -> ... -> d."
+    encoder_hidden: list[Annotated[int, Field(gt=0, le=MAX_WIDTH)]] = Field(
+        [256], max_length=MAX_LAYERS,
+        description="Hidden widths of the reward encoder D -> ... -> d (at most 16 layers "
+        "of at most 8,192).",
     )
-    actor_hidden: list[PositiveInt] = Field([256, 256], description="Actor head widths.")
-    critic_hidden: list[PositiveInt] = Field([256, 256], description="Q head widths.")
+    actor_hidden: list[Annotated[int, Field(gt=0, le=MAX_WIDTH)]] = Field(
+        [256, 256], max_length=MAX_LAYERS,
+        description="Actor head widths (at most 16 layers of at most 8,192).",
+    )
+    critic_hidden: list[Annotated[int, Field(gt=0, le=MAX_WIDTH)]] = Field(
+        [256, 256], max_length=MAX_LAYERS,
+        description="Q head widths (at most 16 layers of at most 8,192).",
+    )
     num_env_runners: NonNegativeInt = Field(
-        0, description="Remote env-runner processes (0 = sample in the driver process)."
+        0, le=MAX_PROCESSES,
+        description="Remote env-runner processes (0 = sample in the driver process; at "
+        "most 1,024; validation also checks their memory, ~0.5 GiB each, against the "
+        "machine's).",
     )
     num_envs_per_env_runner: PositiveInt = Field(
-        1, description="Vectorised envs per env runner."
+        1, le=MAX_PROCESSES, description="Vectorised envs per env runner (at most 1,024)."
     )
     auxiliary: AuxiliarySettings = Field(default_factory=AuxiliarySettings)
     torch_threads: PositiveInt = Field(
-        1,
+        1, le=MAX_PROCESSES,
         description="torch intra-op threads per process. One is fastest for these "
-        "small nets: the limit is single-threaded Python (DESIGN.md §7).",
+        "small nets: the limit is single-threaded Python (DESIGN.md §7). At most 1,024.",
     )
 
 
@@ -235,14 +311,27 @@ class LLESettings(StrictModel):
     """Hyperparameters of the LLE representation (paper §3, Algorithm 2; DESIGN.md §4).
     Used by the LLE methods; ignored by plain SAC."""
 
-    window: int = Field(5, ge=2, description="Temporal window w; w-1 neighbours per state.")
-    lr_w: PositiveFloat = Field(1e-2, description="Gradient-descent step size for W (eq. 1).")
-    lr_z: PositiveFloat = Field(1e-3, description="Adam learning rate for z (eq. 2).")
+    window: int = Field(
+        5, ge=2, le=1_000,
+        description="Temporal window w; w-1 neighbours per state. At most 1,000 and, for "
+        "the LLE methods, at most the episode length (protocol.horizon, else the env's "
+        "default horizon).",
+    )
+    lr_w: PositiveFloat = Field(
+        1e-2, description="Gradient-descent step size for W (eq. 1; finite)."
+    )
+    lr_z: PositiveFloat = Field(1e-3, description="Adam learning rate for z (eq. 2; finite).")
     eps_w: NonNegativeFloat = Field(1e-15, description="Early-stopping threshold for W.")
     eps_z: NonNegativeFloat = Field(1e-10, description="Early-stopping threshold for z.")
-    n_max_w: PositiveInt = Field(100, description="Maximum W steps per LLE update.")
-    n_max_z: PositiveInt = Field(100, description="Maximum z steps per LLE update.")
-    lambda_rec: NonNegativeFloat = Field(1.0, description="Weight of L_rec (eq. 3).")
+    n_max_w: PositiveInt = Field(
+        100, le=MAX_ITERATIONS, description="Maximum W steps per LLE update (at most 10^6)."
+    )
+    n_max_z: PositiveInt = Field(
+        100, le=MAX_ITERATIONS, description="Maximum z steps per LLE update (at most 10^6)."
+    )
+    lambda_rec: NonNegativeFloat = Field(
+        1.0, description="Weight of L_rec (eq. 3; finite)."
+    )
     w_solver: Literal["gradient_descent", "closed_form"] = Field(
         "gradient_descent", description="How W is solved (paper: gradient_descent)."
     )
@@ -250,20 +339,29 @@ class LLESettings(StrictModel):
         1e-3, description="Gram regulariser of the closed form, times trace(C)."
     )
     update_interval: PositiveInt | None = Field(
-        None, description="Env steps between LLE updates; null = lle_batch_size."
+        None, le=MAX_ENV_STEPS,
+        description="Env steps between LLE updates; null = lle_batch_size. At most 10^10.",
     )
     token_size: PositiveInt = Field(
-        1, description="Features per attention token (1 = the paper's scalar tokens)."
+        1, le=MAX_WIDTH,
+        description="Features per attention token (1 = the paper's scalar tokens).",
     )
-    token_embed_dim: PositiveInt = Field(16, description="Attention embedding size e.")
+    token_embed_dim: PositiveInt = Field(
+        16, le=1_024, description="Attention embedding size e (at most 1,024)."
+    )
 
 
 class StopCriteria(StrictModel):
     """When a training run ends."""
 
-    env_steps: PositiveInt = Field(description="Total environment steps to train for.")
+    env_steps: PositiveInt = Field(
+        le=MAX_ENV_STEPS,
+        description="Total environment steps to train for (at most 10^10: weeks at the "
+        "fastest measured rate).",
+    )
     time_budget_s: PositiveFloat | None = Field(
-        None, description="Optional wall-clock limit in seconds."
+        None, le=366 * 86_400,
+        description="Optional wall-clock limit in seconds (finite; at most a year).",
     )
 
 
@@ -271,14 +369,24 @@ class EvalSettings(StrictModel):
     """Deterministic-policy evaluation on a separate env instance."""
 
     interval_env_steps: NonNegativeInt = Field(
-        0, description="Evaluate every this many env steps (0 = only at the end)."
+        0, le=MAX_ENV_STEPS,
+        description="Evaluate every this many env steps (0 = only at the end; at most "
+        "10^10).",
     )
-    episodes: PositiveInt = Field(5, description="Episodes per evaluation.")
+    episodes: PositiveInt = Field(
+        5, le=MAX_EPISODES, description="Episodes per evaluation (at most 10,000)."
+    )
     at_end: bool = Field(True, description="Evaluate once more after the last step.")
     train_return_window: PositiveInt = Field(
-        10, description="Finished training episodes averaged in the logged training "
-        "return and success rate."
+        10, le=MAX_EPISODES,
+        description="Finished training episodes averaged in the logged training "
+        "return and success rate (at most 10,000)."
     )
+
+
+#: Query-parameter names (substrings) that carry credentials.
+_SECRET_WORDS = ("token", "password", "passwd", "secret", "signature", "credential",
+                 "apikey", "api_key")
 
 
 class TrackingSettings(StrictModel):
@@ -287,7 +395,12 @@ class TrackingSettings(StrictModel):
     Secrets (tokens) belong in MLflow's environment variables, never here."""
 
     enabled: bool = Field(True, description="Log this run to MLflow.")
-    uri: str | None = Field(None, description="MLflow tracking URI.")
+    uri: str | None = Field(
+        None,
+        description="MLflow tracking URI, without credentials: a URI with "
+        "user:password@ or a credential query (?token=, ?password=, ...) is an error "
+        "(use MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD / MLFLOW_TRACKING_TOKEN).",
+    )
     experiment: str = Field("lle-service", min_length=1, description="MLflow experiment.")
     run_name: str | None = Field(None, description="Run name (default: env-method-seed).")
     tags: dict[str, str] = Field(default_factory=dict, description="Extra run tags.")
@@ -296,10 +409,33 @@ class TrackingSettings(StrictModel):
         "checkpoints", description="Local folder for checkpoints (relative to the cwd)."
     )
     log_every_env_steps: PositiveInt = Field(
-        1_000,
+        1_000, le=MAX_ENV_STEPS,
         description="Env steps per training iteration: one progress line and one row "
-        "of metrics each (a protocol cycle is never split).",
+        "of metrics each (a protocol cycle is never split). At most 10^10.",
     )
+
+    @field_validator("uri")
+    @classmethod
+    def _no_credentials(cls, uri: str | None) -> str | None:
+        # Issue 12: a config file is shared (git, sweep state, MLflow artifacts), a secret
+        # in it leaks; MLflow reads credentials from its environment variables.
+        if uri is None:
+            return uri
+        try:
+            has_password = urlsplit(uri).password is not None
+            query_keys = [k.lower() for k, _ in parse_qsl(urlsplit(uri).query)]
+        except ValueError:  # not a URL (e.g. a bad IPv6 host): the pattern check remains
+            has_password, query_keys = False, []
+        secret_query = any(word in key for key in query_keys for word in _SECRET_WORDS)
+        if has_password or secret_query or scrub_secrets(uri) != uri:
+            raise PydanticCustomError(
+                SECRET_ERROR,
+                "credentials do not belong in a config file; remove them from the URI and "
+                "set MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (or "
+                "MLFLOW_TRACKING_TOKEN) in the environment, or pass the whole URI as "
+                "$MLFLOW_TRACKING_URI",
+            )
+        return uri
 
 
 class Experiment(StrictModel):
@@ -311,7 +447,9 @@ class Experiment(StrictModel):
         default_factory=lambda: Protocol.model_validate("default"),
         description="Training protocol preset and overrides.",
     )
-    seed: NonNegativeInt = Field(0, description="Seeds torch, numpy, envs and spaces.")
+    seed: Seed = Field(
+        0, description="Seeds torch, numpy, envs and spaces: an integer in [0, 2^32 - 1]."
+    )
     sac: SACSettings = Field(default_factory=SACSettings)
     lle: LLESettings = Field(default_factory=LLESettings)
     stop: StopCriteria
@@ -330,6 +468,26 @@ class Experiment(StrictModel):
     @model_validator(mode="after")
     def _consistent(self) -> "Experiment":
         method = METHODS[self.method]
+        if self.protocol.batch_size > self.sac.buffer_size:
+            raise field_error(
+                "protocol.batch_size",
+                f"must be at most sac.buffer_size ({self.sac.buffer_size:,}): a minibatch "
+                "cannot hold more transitions than the replay buffer",
+                self.protocol.batch_size, related=("sac.buffer_size", "protocol"))
+        if method.uses_lle and self.protocol.lle_batch_size > self.sac.buffer_size:
+            raise field_error(
+                "protocol.lle_batch_size",
+                f"must be at most sac.buffer_size ({self.sac.buffer_size:,}) for the LLE "
+                f"method {self.method}", self.protocol.lle_batch_size,
+                related=("sac.buffer_size", "protocol", "method"))
+        horizon = self.protocol.horizon or get_env_spec(self.env.name).default_horizon
+        if method.uses_lle and horizon is not None and self.lle.window > horizon:
+            where = "protocol.horizon" if self.protocol.horizon else f"{self.env.name}'s horizon"
+            raise field_error(
+                "lle.window",
+                f"must be at most the episode length ({where} = {horizon}): a temporal "
+                "window cannot be longer than an episode", self.lle.window,
+                related=("protocol.horizon", "env"))
         fused_width = 2 * self.sac.feature_dim
         if method.fusion == "self_attention" and fused_width % self.lle.token_size:
             raise ValueError(

@@ -26,7 +26,8 @@ def run_train(args: argparse.Namespace) -> int:
     from lle_service.config import ConfigError, Experiment, apply_overrides, load_config
 
     try:
-        config = load_config(args.config)
+        # With overrides, the memory check runs on the overridden experiment only.
+        config = load_config(args.config, check_resources=not args.set)
         if not isinstance(config, Experiment):
             raise ConfigError([f"{args.config}: is a sweep file (it has base/grid); "
                                "`lle-service train` takes one experiment"])
@@ -77,10 +78,12 @@ def register_train(p: argparse.ArgumentParser) -> None:
 
 
 def _load_sweep(path: str, command: str):
-    """The validated sweep of ``path`` (raises ConfigError)."""
+    """The validated sweep of ``path``, its grid expanded once (raises ConfigError). The
+    memory check is against this machine, except for ``submit``: the job checks again on
+    the cluster when it runs ``sweep`` there."""
     from lle_service.config import ConfigError, Sweep, load_config
 
-    config = load_config(path)
+    config = load_config(path, check_resources=command != "submit")
     if not isinstance(config, Sweep):
         raise ConfigError([f"{path}: is an experiment file (no base/grid); "
                            f"`lle-service {command}` takes a sweep, `lle-service train` "

@@ -1,9 +1,13 @@
-"""Grid points -> Tune trial specs: labels, experiments, placement-group resources."""
+"""Grid points -> Tune trial specs: labels, experiments, placement-group resources.
+
+The experiments come from the sweep's own expansion (validated once, when the file was
+loaded; issue 12), and the driver's Tune callbacks (trial names, folders, placement
+groups) look them up instead of validating each grid point again; only a trial's own
+process, which gets its grid point as JSON, validates it (once)."""
 
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import logging
 import re
@@ -14,7 +18,6 @@ from lle_service.config import (
     Experiment,
     Sweep,
     apply_grid_point,
-    sweep_axes,
 )
 
 logger = logging.getLogger(__name__)
@@ -32,27 +35,42 @@ def point_label(experiment: Experiment, point: dict[str, Any]) -> str:
     return label
 
 
-def point_experiment(name: str, base: dict[str, Any], point: dict[str, Any]
-                     ) -> tuple[str, Experiment]:
-    """The experiment of one grid point (``point``: axis -> value) and its label; it is
-    tracked in the MLflow experiment ``name`` (the sweep's), named by the label."""
-    experiment = Experiment.model_validate(apply_grid_point(base, point))
+def _tracked(name: str, experiment: Experiment, point: dict[str, Any]
+             ) -> tuple[str, Experiment]:
+    """``experiment`` (of grid ``point``) tracked in the MLflow experiment ``name`` (the
+    sweep's), named by its label; and the label."""
     label = point_label(experiment, point)
     tracking = experiment.tracking.model_copy(
         update={"experiment": name, "run_name": experiment.tracking.run_name or label})
     return label, experiment.model_copy(update={"tracking": tracking})
 
 
+def point_experiment(name: str, base: dict[str, Any], point: dict[str, Any]
+                     ) -> tuple[str, Experiment]:
+    """The experiment of one grid point (``point``: axis -> value) and its label; it is
+    tracked in the MLflow experiment ``name`` (the sweep's), named by the label."""
+    return _tracked(name, Experiment.model_validate(apply_grid_point(base, point)), point)
+
+
+#: This process's validated trials: key of (sweep name, base JSON, grid point) -> (label,
+#: experiment), filled by ``trial_specs`` from the sweep's expansion.
+_VALIDATED: dict[str, tuple[str, Experiment]] = {}
+
+
+def _trial_key(name: str, base_json: str, point: dict[str, Any]) -> str:
+    return json.dumps([name, base_json, point], sort_keys=True)
+
+
 def trial_specs(sweep: Sweep) -> list[dict[str, Any]]:
-    """Every grid point as ``{"label", "point", "experiment"}`` (experiment as JSON data);
-    the file must have passed ``Sweep.expand`` (which reports every error at once)."""
-    axes = sweep_axes(sweep)
+    """Every grid point as ``{"label", "point", "experiment"}`` (experiment as JSON data),
+    from the sweep's expansion (``Sweep.grid_points``: validated once, at load time)."""
+    base_json = json.dumps(sweep.base)  # as the driver passes it to the trials
     specs = []
-    for combo in itertools.product(*(values for _, values in axes)):
-        point = {path: value for (path, _), value in zip(axes, combo)}
-        label, experiment = point_experiment(sweep.name, sweep.base, point)
+    for point, experiment in sweep.grid_points():
+        label, tracked = _tracked(sweep.name, experiment, point)
+        _VALIDATED[_trial_key(sweep.name, base_json, point)] = (label, tracked)
         specs.append({"label": label, "point": point,
-                      "experiment": experiment.model_dump(mode="json")})
+                      "experiment": tracked.model_dump(mode="json")})
     return specs
 
 
@@ -65,6 +83,9 @@ def trial_experiment(config: dict[str, Any]) -> tuple[str, Experiment]:
     axis, so Tune's progress table has a column per axis) on the sweep's base."""
     sweep = config["sweep"]
     point = {path: config[path] for path in sweep["axes"]}
+    known = _VALIDATED.get(_trial_key(sweep["name"], sweep["base"], point))
+    if known is not None:  # the driver: validated when the sweep was loaded
+        return known
     return point_experiment(sweep["name"], json.loads(sweep["base"]), point)
 
 
