@@ -4,8 +4,10 @@
     python benchmarks/cli_latency.py [--runs 7] [--file tune_configs/quickstart.yaml]
 
 Each command runs ``--runs`` times as ``python -m lle_service.cli ...`` from this checkout,
-in a new interpreter, the commands in round-robin order; the CPU time (user + system) of the
-child comes from ``os.wait4``. Prints the median CPU and wall time per command and the
+in a new interpreter, the commands in round-robin order after one warm-up round; the CPU time
+(user + system) of the child comes from ``os.wait4``. Bytecode caching is on in the children
+(``PYTHONDONTWRITEBYTECODE`` removed), as for an installed package: without it every run
+compiles the project's modules again (~0.2 s of CPU here). Prints the median CPU and wall time per command and the
 target (< 1 s of CPU each: these commands import no torch, Ray, MLflow or matplotlib,
 ``tests/test_layout.py``), then one line per command:
 
@@ -29,6 +31,7 @@ TARGET_CPU_S = 1.0
 def run_once(argv: list[str]) -> tuple[float, float]:
     """(CPU seconds, wall seconds) of one fresh ``python -m lle_service.cli argv``."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     start = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "lle_service.cli", *argv], cwd=REPO,
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -54,6 +57,8 @@ def main() -> None:
         "sweep_help": ["sweep", "--help"],
     }
     samples: dict[str, list[tuple[float, float]]] = {name: [] for name in commands}
+    for argv in commands.values():  # warm-up: writes the bytecode caches
+        run_once(argv)
     for _ in range(args.runs):
         for name, argv in commands.items():
             samples[name].append(run_once(argv))

@@ -417,7 +417,7 @@ def _float_fields(model: type, prefix: str = ""):
             yield f"{prefix}{name}"
 
 
-FLOAT_FIELDS = sorted(set(_float_fields(Experiment)) - {"protocol"})
+FLOAT_FIELDS = sorted(set(_float_fields(Experiment)))
 
 
 def test_the_schema_has_the_float_fields_the_issue_names():

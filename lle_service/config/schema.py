@@ -184,13 +184,12 @@ class Protocol(StrictModel):
     gradient_steps: PositiveInt = Field(
         le=MAX_ITERATIONS, description="Critic updates per training phase (at most 10^6)."
     )
-    actor_lr: PositiveFloat = Field(description="Adam learning rate of the actor (finite).")
+    actor_lr: PositiveFloat = Field(description="Adam learning rate of the actor.")
     critic_lr: PositiveFloat = Field(
-        description="Adam learning rate of the critics and the shared reward encoder "
-        "(finite)."
+        description="Adam learning rate of the critics and the shared reward encoder."
     )
     alpha_lr: PositiveFloat = Field(
-        description="Adam learning rate of log(alpha) (CleanRL uses the Q lr; finite)."
+        description="Adam learning rate of log(alpha) (CleanRL uses the Q lr)."
     )
     policy_frequency: PositiveInt = Field(
         le=MAX_ITERATIONS,
@@ -239,7 +238,7 @@ class AuxiliarySettings(StrictModel):
     """The auxiliary-loss baselines' settings (methods sac_recon, sac_next, ...)."""
 
     weight: NonNegativeFloat = Field(
-        1.0, description="Weight of the auxiliary loss in the critic loss (finite)."
+        1.0, description="Weight of the auxiliary loss in the critic loss."
     )
     hidden: PositiveInt = Field(
         256, le=MAX_WIDTH, description="Width of the auxiliary networks' MLPs (at most 8,192)."
@@ -266,12 +265,10 @@ class SACSettings(StrictModel):
         "checks that the buffer, (8 * obs_dim + 4 * action_dim + 38) bytes per transition, "
         "fits the memory available, times max_concurrent_trials in a sweep).",
     )
-    initial_alpha: PositiveFloat = Field(
-        0.2, description="Initial entropy coefficient (finite)."
-    )
+    initial_alpha: PositiveFloat = Field(0.2, description="Initial entropy coefficient.")
     autotune_alpha: bool = Field(True, description="Learn alpha towards the target entropy.")
     target_entropy: float | Literal["auto"] = Field(
-        "auto", description="Target entropy (a finite number); 'auto' = -action_dim."
+        "auto", description="Target entropy; 'auto' = -action_dim."
     )
     feature_dim: PositiveInt = Field(
         128, le=MAX_WIDTH,
@@ -317,10 +314,8 @@ class LLESettings(StrictModel):
         "the LLE methods, at most the episode length (protocol.horizon, else the env's "
         "default horizon).",
     )
-    lr_w: PositiveFloat = Field(
-        1e-2, description="Gradient-descent step size for W (eq. 1; finite)."
-    )
-    lr_z: PositiveFloat = Field(1e-3, description="Adam learning rate for z (eq. 2; finite).")
+    lr_w: PositiveFloat = Field(1e-2, description="Gradient-descent step size for W (eq. 1).")
+    lr_z: PositiveFloat = Field(1e-3, description="Adam learning rate for z (eq. 2).")
     eps_w: NonNegativeFloat = Field(1e-15, description="Early-stopping threshold for W.")
     eps_z: NonNegativeFloat = Field(1e-10, description="Early-stopping threshold for z.")
     n_max_w: PositiveInt = Field(
@@ -329,9 +324,7 @@ class LLESettings(StrictModel):
     n_max_z: PositiveInt = Field(
         100, le=MAX_ITERATIONS, description="Maximum z steps per LLE update (at most 10^6)."
     )
-    lambda_rec: NonNegativeFloat = Field(
-        1.0, description="Weight of L_rec (eq. 3; finite)."
-    )
+    lambda_rec: NonNegativeFloat = Field(1.0, description="Weight of L_rec (eq. 3).")
     w_solver: Literal["gradient_descent", "closed_form"] = Field(
         "gradient_descent", description="How W is solved (paper: gradient_descent)."
     )
@@ -339,12 +332,12 @@ class LLESettings(StrictModel):
         1e-3, description="Gram regulariser of the closed form, times trace(C)."
     )
     update_interval: PositiveInt | None = Field(
-        None, le=MAX_ENV_STEPS,
-        description="Env steps between LLE updates; null = lle_batch_size. At most 10^10.",
+        None, description="Env steps between LLE updates; null = lle_batch_size."
     )
     token_size: PositiveInt = Field(
         1, le=MAX_WIDTH,
-        description="Features per attention token (1 = the paper's scalar tokens).",
+        description="Features per attention token (1 = the paper's scalar tokens; at most "
+        "8,192).",
     )
     token_embed_dim: PositiveInt = Field(
         16, le=1_024, description="Attention embedding size e (at most 1,024)."
@@ -361,7 +354,7 @@ class StopCriteria(StrictModel):
     )
     time_budget_s: PositiveFloat | None = Field(
         None, le=366 * 86_400,
-        description="Optional wall-clock limit in seconds (finite; at most a year).",
+        description="Optional wall-clock limit in seconds (at most a year).",
     )
 
 

@@ -196,13 +196,13 @@ class TrialResources(StrictModel):
 
     cpus: PositiveFloat = Field(
         1.0, le=MAX_PROCESSES,
-        description="CPUs reserved for the trial process (learner + local sampling); "
-        "finite, at most 1,024.",
+        description="CPUs reserved for the trial process (learner + local sampling); at "
+        "most 1,024.",
     )
     gpus: NonNegativeFloat = Field(
         0.0, le=64,
         description="GPUs reserved for the trial process; > 0 puts the learner on "
-        "the GPU (needs a CUDA build of torch on the workers). Finite, at most 64."
+        "the GPU (needs a CUDA build of torch on the workers). At most 64."
     )
 
 

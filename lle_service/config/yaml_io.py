@@ -64,7 +64,8 @@ def read_config_text(path: str | Path) -> str:
                            f"most {MAX_FILE_BYTES:,} (1 MiB)"])
     try:
         # O_NONBLOCK: if the path was swapped for a pipe since the stat, open does not wait.
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
+                     | getattr(os, "O_CLOEXEC", 0))
     except OSError as err:
         raise ConfigError([f"{source}: cannot read: {err.strerror}"]) from None
     with os.fdopen(fd, "rb") as f:
