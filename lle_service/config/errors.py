@@ -37,8 +37,9 @@ _REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 8
 SECRET_QUERY_KEYS = ("token", "access_token", "auth", "password", "passwd", "pwd", "secret",
                      "key", "api_key", "apikey", "signature", "x-amz-signature",
                      "x-amz-credential", "x-amz-security-token", "credential", "session")
+# The password runs to the last "@" of the URI: users write "/", "#", "?" and "@" unescaped.
 _USERINFO = re.compile(r"(?P<scheme>[A-Za-z][A-Za-z0-9+.-]*://)(?P<user>[^/?#@\s:]*):"
-                       r"(?P<password>[^\s@]*)@")
+                       r"(?P<password>[^\s'\"]*)@")
 _QUERY_SECRET = re.compile(
     r"(?P<key>[?&;](?:" + "|".join(re.escape(k) for k in SECRET_QUERY_KEYS) + r"))="
     r"(?P<value>[^&#\s'\"]*)", re.IGNORECASE)

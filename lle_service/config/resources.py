@@ -13,14 +13,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Union
+from typing import Any, Union
 
 from lle_service.config.errors import line_of, short_repr, where
+from lle_service.config.schema import Experiment
+from lle_service.config.sweep import Sweep
 from lle_service.envs import get_env_spec
-
-if TYPE_CHECKING:
-    from lle_service.config.schema import Experiment
-    from lle_service.config.sweep import Sweep
 
 #: Resident memory of one Ray worker running an RLlib env runner, estimated: a Python
 #: process importing torch 2.13, Ray 2.60 and RLlib's SingleAgentEnvRunner peaks at
@@ -69,7 +67,7 @@ class TrialMemory:
     got: int
 
 
-def trial_memory(experiment: "Experiment", *, own_process: bool) -> TrialMemory | None:
+def trial_memory(experiment: Experiment, *, own_process: bool) -> TrialMemory | None:
     """The memory one run of ``experiment`` needs (its replay buffer, plus a process per
     remote env runner, plus its own process if ``own_process``: a Tune trial); None if the
     env's dims are not declared for these options."""
@@ -99,7 +97,7 @@ def _gib(n: int) -> str:
 
 
 def check_memory(
-    config: Union["Experiment", "Sweep"],
+    config: Union[Experiment, Sweep],
     *,
     source: str,
     lines: dict[tuple, int] | None = None,
@@ -107,8 +105,6 @@ def check_memory(
 ) -> list[str]:
     """Error lines if ``config`` cannot be served by ``available`` bytes (default: what
     this machine has available now); an empty list if it can or nothing is known."""
-    from lle_service.config.sweep import Sweep
-
     if available is None:
         available = available_memory_bytes()
     if available is None:

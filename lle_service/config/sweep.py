@@ -47,7 +47,7 @@ from lle_service.config.schema import (
 
 #: Default of ``Sweep.max_trials`` (the paper's largest grid has 720 trials).
 DEFAULT_MAX_TRIALS = 5_000
-#: The largest ``max_trials`` may be set to (expanding validates every trial, ~1 ms each).
+#: The largest ``max_trials`` may be set to (loading validates every trial: ~0.4 ms each).
 MAX_TRIALS_LIMIT = 100_000
 
 
