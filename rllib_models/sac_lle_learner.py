@@ -7,7 +7,8 @@
 * ``lle_update``: the full LLE_Update (Algorithm 2) on a fresh batch of ``lle_batch_size``
   states with their temporal neighbours: W by the LLE learner connector (eq. 1), then the z
   loop on L_z + lambda_rec * L_rec (eqs. 2-3) with early stopping. The algorithm calls it
-  every ``lle_update_interval`` env steps through ``LearnerGroup.foreach_learner``.
+  on ``rllib_models.lle_schedule``'s schedule (every ``update_interval`` SAC updates or env
+  steps) through ``LearnerGroup.foreach_learner``.
 """
 
 from __future__ import annotations
@@ -104,10 +105,11 @@ class SACLLELearner(BackboneSACLearner):
             max_steps=config.lle["n_max_z"],
         )
         w_info = shared.get(LLE_WEIGHT_INFO, {})
+        nan = float("nan")
         result = {
-            "loss_w": w_info.get("loss_w", float("nan")),
-            "w_iterations": w_info.get("w_iterations", float("nan")),
-            "w_seconds": w_info.get("w_seconds", float("nan")),
+            **{key: w_info.get(key, nan) for key in (
+                "loss_w", "loss_w_closed_form", "w_gap", "w_capped_fraction", "w_iterations",
+                "w_seconds")},
             **z_result,
             "seconds": time.perf_counter() - t0,
         }

@@ -305,7 +305,7 @@ class SACSettings(StrictModel):
 
 
 class LLESettings(StrictModel):
-    """Hyperparameters of the LLE representation (paper §3, Algorithm 2; DESIGN.md §4).
+    """Hyperparameters of the LLE representation (paper §3, Algorithm 2; docs/design.md §4).
     Used by the LLE methods; ignored by plain SAC."""
 
     window: int = Field(
@@ -314,25 +314,46 @@ class LLESettings(StrictModel):
         "the LLE methods, at most the episode length (protocol.horizon, else the env's "
         "default horizon).",
     )
-    lr_w: PositiveFloat = Field(1e-2, description="Gradient-descent step size for W (eq. 1).")
+    lr_w: PositiveFloat = Field(
+        1e-2, description="w_solver gradient_descent: step size for W (eq. 1) on each "
+        "neighbourhood's Gram matrix normalised to mean squared neighbour distance 1 "
+        "(scale-free; the stable step is >= 0.5 / (window - 1), larger steps are capped at "
+        "it and logged as lle/w_capped_fraction). Unused by closed_form."
+    )
     lr_z: PositiveFloat = Field(1e-3, description="Adam learning rate for z (eq. 2).")
-    eps_w: NonNegativeFloat = Field(1e-15, description="Early-stopping threshold for W.")
+    eps_w: NonNegativeFloat = Field(
+        1e-15, description="w_solver gradient_descent: early-stopping threshold on the "
+        "decrease of L_W (Algorithm 2). Unused by closed_form."
+    )
     eps_z: NonNegativeFloat = Field(1e-10, description="Early-stopping threshold for z.")
     n_max_w: PositiveInt = Field(
-        100, le=MAX_ITERATIONS, description="Maximum W steps per LLE update (at most 10^6)."
+        100, le=MAX_ITERATIONS, description="w_solver gradient_descent: maximum W steps "
+        "per LLE update (at most 10^6)."
     )
     n_max_z: PositiveInt = Field(
         100, le=MAX_ITERATIONS, description="Maximum z steps per LLE update (at most 10^6)."
     )
     lambda_rec: NonNegativeFloat = Field(1.0, description="Weight of L_rec (eq. 3).")
     w_solver: Literal["gradient_descent", "closed_form"] = Field(
-        "gradient_descent", description="How W is solved (paper: gradient_descent)."
+        "closed_form", description="How W (eq. 1) is solved: 'closed_form' (the exact "
+        "regularised minimiser, the default: measured on replay data it is 10-40x faster "
+        "than 100 GD steps, and the paper's GD at lr_w 1e-2 stays 2-56% above its L_W; "
+        "docs/sac_lle.md) or 'gradient_descent' (the paper's Algorithm 2: projected GD "
+        "with early stopping, lr_w / eps_w / n_max_w)."
     )
     closed_form_reg: PositiveFloat = Field(
         1e-3, description="Gram regulariser of the closed form, times trace(C)."
     )
     update_interval: PositiveInt | None = Field(
-        None, description="Env steps between LLE updates; null = lle_batch_size."
+        None, description="LLE_Update every this many update_interval_unit (Algorithm 1's "
+        "lle_update_interval); null = protocol.lle_batch_size of that unit."
+    )
+    update_interval_unit: Literal["updates", "env_steps"] = Field(
+        "updates", description="What update_interval counts: 'updates' = SAC minibatch "
+        "updates (the paper's Algorithm 1: 'training iteration mod lle_update_interval'; an "
+        "LLE update runs right after every interval-th SAC update), 'env_steps' = environment "
+        "steps (checked after each protocol cycle's updates). Under the robosuite protocol "
+        "they give 0.98 vs 2.44 LLE updates per 1,000 SAC updates (docs/design.md §4)."
     )
     token_size: PositiveInt = Field(
         1, le=MAX_WIDTH,
