@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from lle_service.checkpoints import write_checkpoint_metadata
+from lle_service.checkpoints import write_checkpoint_files
 from lle_service.config import Experiment
 from lle_service.rollout import rollout
 from lle_service.tracking import RunTracker, redact_uri, resolve_tracking_uri
@@ -323,8 +323,8 @@ def _save_checkpoint(algo: Any, experiment: Experiment, tracker: RunTracker | No
     path = (Path(experiment.tracking.checkpoint_dir) / name).resolve()
     path.mkdir(parents=True, exist_ok=True)
     algo.save_to_path(str(path))
-    write_checkpoint_metadata(
-        path, experiment,
+    write_checkpoint_files(
+        path, algo, experiment,
         run_id=tracker.run_id if tracker else None,
         tracking_uri=redact_uri(tracker.uri) if tracker else None,
     )

@@ -146,10 +146,27 @@ def has_checkpoint(client: MlflowClient, record: RunRecord) -> bool:
 
 
 def download_checkpoint(client: MlflowClient, record: RunRecord, into: Path) -> Path:
-    """The run's ``checkpoint/`` artifact folder, downloaded under ``into``."""
-    dest = into / record.run_id
-    dest.mkdir(parents=True, exist_ok=True)
-    return Path(client.download_artifacts(record.run_id, CHECKPOINT_ARTIFACT, str(dest)))
+    """The analysis files of the run's ``checkpoint/`` artifact (``lle_service.json`` and
+    the weights-only ``module_state.pt``: ``lle_service.checkpoints``), downloaded into a
+    folder under ``into``. RLlib's pickles in the artifact are not even downloaded."""
+    from lle_service.checkpoints import METADATA_FILE, WEIGHTS_FILE
+
+    folder = into / record.run_id / CHECKPOINT_ARTIFACT
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in (METADATA_FILE, WEIGHTS_FILE):
+        try:
+            # Artifact stores differ in where a single file lands (dst/name or
+            # dst/checkpoint/name); the returned path says.
+            local = Path(client.download_artifacts(
+                record.run_id, f"{CHECKPOINT_ARTIFACT}/{name}", str(folder)))
+        except Exception as err:  # noqa: BLE001 - MLflow raises several types for a missing file
+            if name == METADATA_FILE:
+                raise OSError(f"run {record.run_id}: cannot download "
+                              f"{CHECKPOINT_ARTIFACT}/{name}: {str(err).splitlines()[0]}") from None
+            continue
+        if local != folder / name:
+            local.replace(folder / name)
+    return folder
 
 
 def report_experiment_id(records: list[RunRecord]) -> str:

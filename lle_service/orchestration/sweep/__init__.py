@@ -14,7 +14,8 @@ Fault tolerance
     ``checkpoint.every_iterations`` iterations and after the last one it also reports a
     checkpoint: RLlib's ``Algorithm.save_to_path`` (module, optimizers, counters, metrics;
     the replay buffer only with ``checkpoint.store_buffer``) plus the loop state and the
-    trial's MLflow run id (``trial_state.json``). ``FailureConfig(max_failures)`` restarts
+    trial's MLflow run id (``trial_state.json``) and the weights-only module file and
+    metadata that analysis commands load (``lle_service.checkpoints``). ``FailureConfig(max_failures)`` restarts
     a failed trial from its last checkpoint; the restored trial re-opens the same MLflow run
     and does not log again the env steps that run already holds (MLflow cannot delete
     metric points), so each metric stays one strictly increasing series. A trial that

@@ -88,7 +88,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     from ray import tune
 
     from lle_service.builder import build_algorithm_config, seed_everything
-    from lle_service.checkpoints import write_checkpoint_metadata
+    from lle_service.checkpoints import write_checkpoint_files
     from lle_service.orchestration.training import LoopState, TrainingLoop
     from lle_service.tracking import redact_uri
 
@@ -131,8 +131,8 @@ def sweep_trainable(config: dict[str, Any]) -> None:
                 return
             with tempfile.TemporaryDirectory(prefix="lle-ckpt-") as tmp:
                 algo.save_to_path(tmp)
-                write_checkpoint_metadata(
-                    Path(tmp), experiment, run_id=run_id,
+                write_checkpoint_files(
+                    Path(tmp), algo, experiment, run_id=run_id,
                     tracking_uri=redact_uri(meta["tracking_uri"]) if tracker else None)
                 (Path(tmp) / TRIAL_STATE_FILE).write_text(json.dumps(
                     {"loop": loop.state.to_dict(), "run_id": run_id, "restores": restores,
