@@ -1,7 +1,8 @@
 # The lle-service image: the pinned stack (pyproject.toml + requirements.lock) and the project,
 # for every node of a Ray cluster (cluster launcher, KubeRay) and for `ray job submit`.
 # Build from the repository root:
-#   docker build -f deploy/Dockerfile -t lle-service:0.1.0-ray2.60.0 .
+#   docker build -f deploy/Dockerfile -t lle-service:0.1.0-ray2.60.0 \
+#       --build-arg GIT_COMMIT=$(git rev-parse HEAD) .
 # GPU nodes: --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu128 (a CUDA build of
 # the same torch version; the pins stay the same).
 FROM python:3.11-slim
@@ -24,6 +25,11 @@ COPY pyproject.toml requirements.lock README.md ./
 COPY lle_service ./lle_service
 COPY rllib_models ./rllib_models
 COPY tune_configs ./tune_configs
+# The image has no .git: runs read their commit from this record (lle_service/provenance.py).
+# Pass --build-arg GIT_COMMIT=$(git rev-parse HEAD); without it runs record "unknown".
+ARG GIT_COMMIT=unknown
+RUN printf '{"git_commit": "%s", "git_dirty": "unknown", "recorded_by": "docker build"}\n' \
+      "${GIT_COMMIT}" > lle_service/_provenance.json
 
 # torch from the CPU (or the chosen CUDA) index at the locked version, then the project with
 # every dependency at its requirements.lock version (the `pip -c` install of `make setup`).

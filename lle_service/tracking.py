@@ -3,7 +3,8 @@
 One MLflow run per training run: every resolved config value as a param (flattened,
 keys sanitised to MLflow's allowed characters), metrics against env steps, the resolved
 YAML and the final checkpoint as artifacts, tags for filtering (env, method, seed,
-protocol, hardware). Tracking URIs are logged with any credentials removed; tokens live
+protocol, hardware) and the run's provenance (git commit, dirty flag, installed versions:
+:mod:`lle_service.provenance`). Tracking URIs are logged with any credentials removed; tokens live
 in MLflow's own environment variables (MLFLOW_TRACKING_TOKEN) and are never read here.
 """
 
@@ -24,6 +25,7 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from lle_service import __version__
+from lle_service.provenance import TAG_RESTORED_WITH, provenance_tags, restored_with
 
 DEFAULT_DB = "mlflow.db"
 DEFAULT_ARTIFACT_DIR = "mlartifacts"
@@ -108,7 +110,7 @@ class RunTracker:
         run = self.client.create_run(
             self.experiment_id,
             run_name=run_name,
-            tags={**hardware_tags(), "lle_service.version": __version__,
+            tags={**hardware_tags(), **provenance_tags(), "lle_service.version": __version__,
                   "mlflow.runName": run_name, **tags},
         )
         self.run_id = run.info.run_id
@@ -123,7 +125,9 @@ class RunTracker:
     @classmethod
     def attach(cls, *, uri: str, run_id: str) -> "RunTracker":
         """Re-open an existing run (a restored sweep trial continues its own run): marks
-        it RUNNING again and logs into it; nothing is created."""
+        it RUNNING again and logs into it; nothing is created. If this attempt's code or
+        versions differ from the run's provenance tags, the run is tagged
+        ``provenance.restored_with`` (the report flags it as a mix)."""
         self = cls.__new__(cls)
         self.uri = uri
         self.client = MlflowClient(tracking_uri=uri)
@@ -132,6 +136,11 @@ class RunTracker:
         self.experiment_id = run.info.experiment_id
         if run.info.status != "RUNNING":
             self.client.update_run(run_id, status="RUNNING")
+        changed = restored_with(dict(run.data.tags), provenance_tags())
+        if changed:
+            previous = run.data.tags.get(TAG_RESTORED_WITH)
+            self.client.set_tag(run_id, TAG_RESTORED_WITH,
+                                f"{previous}; {changed}"[:5000] if previous else changed)
         return self
 
     def max_logged_step(self, key: str = "env_steps") -> int:

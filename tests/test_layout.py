@@ -74,6 +74,11 @@ def offenders(package: str, forbidden: tuple[str, ...]) -> dict[str, list[str]]:
                              "lle_service.cli", "lle_service.tracking", "rllib_models")),
     ("lle_service.checkpoints", ("lle_service.orchestration", "lle_service.report",
                                  "lle_service.cli")),
+    # Provenance runs in every tracked process (and in a bare image build): stdlib only.
+    ("lle_service.provenance", ("lle_service.config", "lle_service.builder",
+                                "lle_service.orchestration", "lle_service.report",
+                                "lle_service.cli", "lle_service.tracking", "rllib_models",
+                                "torch", "ray", "mlflow", "matplotlib", "robosuite", "mujoco")),
     # The report sits beside orchestration: neither imports the other.
     ("lle_service.orchestration", ("lle_service.report",)),
     ("lle_service.report", ("lle_service.orchestration", "lle_service.builder")),

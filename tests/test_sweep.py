@@ -229,6 +229,11 @@ def test_sweep_runs_four_trials_with_one_tagged_mlflow_run_each(
         assert tags["sweep_id"] == result.sweep_id and tags["env"] == "Pendulum-v1"
         assert tags["trial_id"] in {t["trial_id"] for t in result.trials}
         assert run.data.params["stop.env_steps"] == "400"
+        # Issue 15: sweep trials carry the provenance tags (the trial's commit = this checkout's).
+        assert tags["provenance.git_commit"] == subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True,
+            check=True).stdout.strip()
+        assert tags["version.torch"] and tags["hardware.cpu"]
         steps = [m.step for m in client.get_metric_history(run.info.run_id, "env_steps")]
         assert steps == sorted(set(steps)) and steps[-1] >= 400
         assert client.get_metric_history(run.info.run_id, "learner/critic_loss")

@@ -55,6 +55,11 @@ def test_sac_run_is_logged_to_mlflow_server_and_read_back(ray_local, mlflow_serv
     assert run.data.tags["env"] == "Pendulum-v1" and run.data.tags["method"] == "sac"
     assert run.data.tags["seed"] == "1" and run.data.tags["suite"] == "pytest"
     assert run.data.tags["hardware.cpu"]
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    assert run.data.tags["provenance.git_commit"] == head  # issue 15: provenance on every run
+    assert run.data.tags["provenance.git_dirty"] in ("true", "false")
+    assert run.data.tags["version.ray"] == "2.60.0"
     params = run.data.params
     assert params["protocol.batch_size"] == "64"
     assert params["sac.encoder_hidden"] == "[64]"

@@ -36,7 +36,8 @@ _TERMINAL = ("SUCCEEDED", "FAILED", "STOPPED")
 
 
 def project_root() -> Path:
-    return Path(__file__).resolve().parents[1]
+    """The folder holding lle_service/ (this file is lle_service/orchestration/jobs.py)."""
+    return Path(__file__).resolve().parents[2]
 
 
 def pinned_requirements(root: Path | None = None) -> list[str]:
@@ -120,8 +121,11 @@ def explain_client_error(err: BaseException, token: str | None) -> str:
 
 
 def stage_working_dir(sweep_file: Path, dest: Path, root: Path | None = None) -> str:
-    """Copy the project's code and configs into ``dest`` (the job's working_dir); returns
-    the sweep file's path relative to it."""
+    """Copy the project's code and configs into ``dest`` (the job's working_dir), with a
+    provenance record of ``root``'s commit (``lle_service/_provenance.json``); returns the
+    sweep file's path relative to it."""
+    from lle_service.provenance import write_record
+
     root = root or project_root()
     for name in PROJECT_FILES:
         src = root / name
@@ -129,6 +133,8 @@ def stage_working_dir(sweep_file: Path, dest: Path, root: Path | None = None) ->
             shutil.copytree(src, dest / name, ignore=_IGNORE)
         elif src.exists():
             shutil.copy2(src, dest / name)
+    # The working_dir has no .git: its runs read their commit from this record (issue 15).
+    write_record(dest / "lle_service", recorded_by="lle-service submit", root=root)
     sweep_file = sweep_file.resolve()
     try:
         rel = sweep_file.relative_to(root)
