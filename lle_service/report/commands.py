@@ -1,4 +1,4 @@
-"""The report layer's command line: ``report`` and ``attention``.
+"""The report layer's command line: ``report``, ``attention`` and ``references``.
 
 Each ``register_<name>(parser)`` adds one subcommand's arguments and its handler. This module
 imports only the standard library and the report's constants; a handler imports what it runs.
@@ -128,3 +128,63 @@ def register_attention(p: argparse.ArgumentParser) -> None:
                         "$MLFLOW_TRACKING_URI, then sqlite:///./mlflow.db)")
     p.add_argument("--no-tracking", action="store_true", help="do not log to MLflow")
     p.set_defaults(func=run_attention)
+
+
+def run_references(args: argparse.Namespace) -> int:
+    from lle_service.config.schema import PROTOCOL_PRESETS
+    from lle_service.envs import known_env_names
+    from lle_service.report import references as refs
+
+    unknown = [name for name in args.envs if name not in known_env_names()]
+    if unknown:  # before any env is built
+        print(f"error: env: unknown environment(s) {', '.join(unknown)}; see `lle-service envs`",
+              file=sys.stderr)
+        return 2
+    horizon = args.horizon if args.horizon is not None else PROTOCOL_PRESETS[args.protocol][
+        "horizon"]
+    table = Path(args.table)
+    try:
+        entries = refs.load_table(table)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        print(f"error: --table {table}: not a reference table ({err})", file=sys.stderr)
+        return 2
+    for name in args.envs:
+        entry = refs.measure_entry(name, horizon=horizon, episodes=args.episodes, seed=args.seed)
+        entries = refs.upsert(entries, entry)
+        if not args.dry_run:  # after each env: a long robosuite measurement is never lost
+            refs.save_table(entries, table)
+        upper = "none" if entry.upper.value is None else f"{entry.upper.value:g}"
+        success = ("" if entry.random.success_rate is None
+                   else f", success rate {entry.random.success_rate:.2f}")
+        print(f"{name} (horizon {entry.horizon}): random-policy return "
+              f"{entry.random.return_mean:.4g} +- {entry.random.return_std:.3g} (std over "
+              f"{entry.random.episodes} episodes, seeds {args.seed}..{args.seed + args.episodes - 1}"
+              f"{success}); upper reference {upper}; {entry.measured['wall_s']} s")
+    if not args.dry_run:
+        print(f"wrote {table} ({len(entries)} entr{'y' if len(entries) == 1 else 'ies'})")
+    return 0
+
+
+def register_references(p: argparse.ArgumentParser) -> None:
+    from lle_service.report.references import DEFAULT_EPISODES, DEFAULT_SEED, TABLE_FILE
+
+    p.description = ("Measure the uniform-random policy's evaluation return on each env (fixed "
+                     "seeds, the protocol's horizon, default env options) and store it, with "
+                     "the env's upper reference, in the versioned table that `lle-service "
+                     "report` normalises by. An entry with the same env, horizon and options "
+                     "is replaced.")
+    p.add_argument("envs", nargs="+", metavar="ENV", help="registered env name(s)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--protocol", choices=("default", "robosuite"), default="default",
+                       help="take the horizon of this protocol preset (default: default, "
+                            "i.e. the env's own limit; robosuite: 500)")
+    which.add_argument("--horizon", type=_int_at_least(1), default=None, metavar="N",
+                       help="episode length limit instead of a protocol's")
+    p.add_argument("--episodes", type=_int_at_least(1), default=DEFAULT_EPISODES, metavar="N",
+                   help=f"episodes per env (default {DEFAULT_EPISODES})")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED, metavar="N",
+                   help=f"seed of the first episode (default {DEFAULT_SEED})")
+    p.add_argument("--table", default=str(TABLE_FILE), metavar="PATH",
+                   help="the table to update (default: the one the report reads)")
+    p.add_argument("--dry-run", action="store_true", help="measure and print; write nothing")
+    p.set_defaults(func=run_references)
