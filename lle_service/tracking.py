@@ -5,6 +5,12 @@ keys sanitised to MLflow's allowed characters), metrics against env steps, the r
 YAML and the final checkpoint as artifacts, tags for filtering (env, method, seed,
 protocol, hardware). Tracking URIs are logged with any credentials removed; tokens live
 in MLflow's own environment variables (MLFLOW_TRACKING_TOKEN) and are never read here.
+
+Metric rows never make training wait for the tracking server: they go into a bounded local
+queue (``MetricQueue``) that a background thread sends in order, retrying while the server
+is unreachable. Past ``tracking.retry_budget_s`` (or a full queue) the run fails with one
+line naming the env steps that were not logged (issue 14: an MLflow outage mid-trial loses
+nothing, and never leaves a silent gap).
 """
 
 from __future__ import annotations
@@ -15,6 +21,9 @@ import os
 import platform
 import re
 import socket
+import threading
+import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
@@ -88,6 +97,161 @@ def hardware_tags() -> dict[str, str]:
     }
 
 
+class TrackingUnavailable(RuntimeError):
+    """The tracking server stayed unreachable past the retry budget (or the local queue
+    filled up); the message is one line naming the server, the rows not logged and the
+    setting that bounds the wait."""
+
+
+class MetricQueue:
+    """Metric rows of one run on their way to the tracking server, oldest first.
+
+    ``put`` only appends (training never waits); a daemon thread sends the oldest rows (up
+    to 1,000 metrics per request) and drops them once the server has accepted them. A
+    failed request is retried with backoff (0.5 s doubling to 5 s) without MLflow's own
+    retries, so rows arrive soon after the server is back. Rows keep the timestamps they
+    were logged with: a request that reached the server but whose answer was lost is
+    stored once when sent again (MLflow's SQL store drops identical metric rows).
+
+    ``check`` raises ``TrackingUnavailable`` once the oldest unsent row is older than
+    ``budget_s`` or more than ``max_rows`` rows wait; ``flush`` waits for the queue to
+    drain within the same budget.
+    """
+
+    _BATCH = 1000  # MLflow's limit on metrics per log-batch request
+
+    def __init__(self, client: MlflowClient, run_id: str, *, budget_s: float,
+                 max_rows: int, request_timeout_s: float = 10.0):
+        self.client = client
+        self.run_id = run_id
+        self.budget_s = float(budget_s)
+        self.max_rows = int(max_rows)
+        self.request_timeout_s = request_timeout_s
+        # (enqueue time, step, metrics) per row: appended by the training thread, popped by
+        # the sender once sent, both under _cond (which also wakes the sender).
+        self._rows: deque[tuple[float, int, list[Metric]]] = deque()
+        self._cond = threading.Condition()
+        self._closed = False
+        self.last_error: str | None = None
+        self.failed_requests = 0
+        self.seconds_sending = 0.0  # sender-thread time spent in requests (benchmarks)
+        self._send = self._rest_sender() or self._client_sender
+        self._thread = threading.Thread(target=self._run, name=f"mlflow-queue-{run_id[:8]}",
+                                        daemon=True)
+        self._thread.start()
+
+    # ---- the training thread's side ------------------------------------------------------
+
+    def put(self, step: int, metrics: list[Metric]) -> None:
+        self.check()
+        with self._cond:
+            self._rows.append((time.monotonic(), step, metrics))
+            self._cond.notify()
+        self.check()
+
+    def check(self) -> None:
+        """Raise ``TrackingUnavailable`` if the queue is past its bounds."""
+        with self._cond:
+            rows = list(self._rows)
+        if not rows:
+            return
+        waited = time.monotonic() - rows[0][0]
+        if waited > self.budget_s:
+            reason = (f"unreachable for {waited:.0f} s (tracking.retry_budget_s="
+                      f"{self.budget_s:g})")
+        elif len(rows) > self.max_rows:
+            reason = (f"behind by {len(rows)} rows (tracking.max_queued_rows="
+                      f"{self.max_rows})")
+        else:
+            return
+        self.close()
+        raise TrackingUnavailable(
+            f"MLflow tracking server {redact_uri(self.client.tracking_uri)} {reason}: "
+            f"{len(rows)} metric row(s) of run {self.run_id} at env steps {rows[0][1]}.."
+            f"{rows[-1][1]} were not logged (last error: {self.last_error or 'none'})")
+
+    def flush(self) -> None:
+        """Wait until every queued row is sent (raises ``TrackingUnavailable`` past the
+        budget)."""
+        while True:
+            with self._cond:
+                if not self._rows:
+                    return
+                self._cond.wait(timeout=0.2)
+            self.check()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    # ---- the sender thread -------------------------------------------------------------
+
+    def _run(self) -> None:
+        backoff = 0.5
+        while True:
+            with self._cond:
+                while not self._rows and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                rows, size = [], 0
+                for row in self._rows:
+                    if rows and size + len(row[2]) > self._BATCH:
+                        break
+                    rows.append(row)
+                    size += len(row[2])
+            t0 = time.perf_counter()
+            try:
+                metrics = [m for _, _, batch in rows for m in batch]
+                for i in range(0, len(metrics), self._BATCH):
+                    self._send(metrics[i : i + self._BATCH])
+            except Exception as err:  # noqa: BLE001 - retried until the budget says stop
+                self.failed_requests += 1
+                text = str(err).strip().splitlines()
+                self.last_error = type(err).__name__ + (f": {text[0][:200]}" if text else "")
+                with self._cond:
+                    self._cond.wait(timeout=backoff)
+                backoff = min(backoff * 2, 5.0)
+                continue
+            finally:
+                self.seconds_sending += time.perf_counter() - t0
+            backoff = 0.5
+            with self._cond:
+                for _ in rows:
+                    self._rows.popleft()
+                self._cond.notify_all()
+
+    def _client_sender(self, metrics: list[Metric]) -> None:
+        self.client.log_batch(self.run_id, metrics=metrics)
+
+    def _rest_sender(self):
+        """For an http(s) server: one log-batch request without MLflow's built-in retries
+        (up to ~2 minutes of backoff per call), so this queue's own retry loop decides."""
+        if not self.client.tracking_uri.startswith(("http://", "https://")):
+            return None
+        from mlflow.protos.service_pb2 import LogBatch
+        from mlflow.utils.credentials import get_default_host_creds
+        from mlflow.utils.proto_json_utils import message_to_json
+        from mlflow.utils.rest_utils import http_request, verify_rest_response
+
+        endpoint = "/api/2.0/mlflow/runs/log-batch"
+
+        def send(metrics: list[Metric]) -> None:
+            body = json.loads(message_to_json(LogBatch(
+                run_id=self.run_id, metrics=[m.to_proto() for m in metrics])))
+            response = http_request(
+                get_default_host_creds(self.client.tracking_uri), endpoint, "POST",
+                json=body, max_retries=0, backoff_factor=0, timeout=self.request_timeout_s,
+                raise_on_status=False)
+            verify_rest_response(response, endpoint)
+
+        return send
+
+
 class RunTracker:
     """Owns one MLflow run. Use as a context manager: the run ends FINISHED on success,
     FAILED on an exception, KILLED on Ctrl-C."""
@@ -101,6 +265,8 @@ class RunTracker:
         params: dict[str, Any],
         tags: dict[str, str],
         resolved_yaml: str,
+        retry_budget_s: float = 600.0,
+        max_queued_rows: int = 1000,
     ):
         self.uri = uri
         self.client = MlflowClient(tracking_uri=uri)
@@ -116,12 +282,15 @@ class RunTracker:
         for i in range(0, len(flat), 100):  # MLflow takes at most 100 params per batch
             self.client.log_batch(self.run_id, params=flat[i : i + 100])
         self.client.log_text(self.run_id, resolved_yaml, "config/resolved.yaml")
+        self.queue = MetricQueue(self.client, self.run_id, budget_s=retry_budget_s,
+                                 max_rows=max_queued_rows)
 
     def _experiment_id(self, name: str) -> str:
         return ensure_experiment(self.client, name)
 
     @classmethod
-    def attach(cls, *, uri: str, run_id: str) -> "RunTracker":
+    def attach(cls, *, uri: str, run_id: str, retry_budget_s: float = 600.0,
+               max_queued_rows: int = 1000) -> "RunTracker":
         """Re-open an existing run (a restored sweep trial continues its own run): marks
         it RUNNING again and logs into it; nothing is created."""
         self = cls.__new__(cls)
@@ -132,6 +301,8 @@ class RunTracker:
         self.experiment_id = run.info.experiment_id
         if run.info.status != "RUNNING":
             self.client.update_run(run_id, status="RUNNING")
+        self.queue = MetricQueue(self.client, self.run_id, budget_s=retry_budget_s,
+                                 max_rows=max_queued_rows)
         return self
 
     def max_logged_step(self, key: str = "env_steps") -> int:
@@ -140,25 +311,35 @@ class RunTracker:
         return max((m.step for m in history), default=-1)
 
     def set_status(self, status: str) -> None:
-        """End the run with ``status`` (FINISHED, FAILED, KILLED)."""
+        """End the run with ``status`` (FINISHED, FAILED, KILLED), after its queued metrics."""
+        self.queue.flush()
+        self.queue.close()
         self.client.set_terminated(self.run_id, status=status)
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
-        rows = [
-            Metric(sanitize_key(k), float(v), int(mlflow.utils.time.get_current_time_millis()), step)
-            for k, v in metrics.items()
-            if v is not None and math.isfinite(float(v))
-        ]
-        for i in range(0, len(rows), 1000):
-            self.client.log_batch(self.run_id, metrics=rows[i : i + 1000])
+        """Queue one row of metrics at ``step`` (sent in the background; raises
+        ``TrackingUnavailable`` once the queue is past ``tracking.retry_budget_s`` or
+        ``tracking.max_queued_rows``)."""
+        now = int(mlflow.utils.time.get_current_time_millis())
+        rows = [Metric(sanitize_key(k), float(v), now, step) for k, v in metrics.items()
+                if v is not None and math.isfinite(float(v))]
+        if rows:
+            self.queue.put(step, rows)
+
+    def flush(self) -> None:
+        """Wait until every queued metric row has reached the server."""
+        self.queue.flush()
 
     def set_tags(self, tags: dict[str, str]) -> None:
+        self.queue.flush()  # tags and artifacts after the metrics logged before them
         self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
 
     def log_artifacts(self, local_dir: str | Path, artifact_path: str) -> None:
+        self.queue.flush()
         self.client.log_artifacts(self.run_id, str(local_dir), artifact_path)
 
     def log_text(self, text: str, artifact_file: str) -> None:
+        self.queue.flush()
         self.client.log_text(self.run_id, text, artifact_file)
 
     def __enter__(self) -> "RunTracker":
@@ -166,13 +347,20 @@ class RunTracker:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            status = "FINISHED"
-        elif issubclass(exc_type, KeyboardInterrupt):
-            status = "KILLED"
-        else:
-            status = "FAILED"
-            self.client.set_tag(self.run_id, "error", f"{exc_type.__name__}: {exc}"[:5000])
-        self.client.set_terminated(self.run_id, status=status)
+            self.set_status("FINISHED")
+            return
+        if issubclass(exc_type, TrackingUnavailable):
+            self.queue.close()
+            return  # the server is what failed: nothing more can be recorded there
+        try:
+            if issubclass(exc_type, KeyboardInterrupt):
+                self.set_status("KILLED")
+            else:
+                self.queue.flush()
+                self.client.set_tag(self.run_id, "error", f"{exc_type.__name__}: {exc}"[:5000])
+                self.set_status("FAILED")
+        except TrackingUnavailable:
+            self.queue.close()  # the original error propagates; the server is gone too
 
 
 def ensure_experiment(client: MlflowClient, name: str) -> str:

@@ -300,6 +300,18 @@ class TrackingSettings(StrictModel):
         description="Env steps per training iteration: one progress line and one row "
         "of metrics each (a protocol cycle is never split).",
     )
+    retry_budget_s: PositiveFloat = Field(
+        600.0,
+        description="How long metric rows may wait for an unreachable tracking server: "
+        "they queue locally and are resent in order (training goes on meanwhile); once "
+        "the oldest unsent row is older than this, the run fails with one line naming the "
+        "env steps not logged (never a silent gap).",
+    )
+    max_queued_rows: PositiveInt = Field(
+        1_000,
+        description="Bound of that local queue, in metric rows (one row per training "
+        "iteration); a full queue fails the run the same way.",
+    )
 
 
 class Experiment(StrictModel):

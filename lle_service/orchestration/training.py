@@ -279,6 +279,8 @@ def train(
             params=run_params(experiment),
             tags=run_tags(experiment, uri),
             resolved_yaml=experiment.resolved_yaml(),
+            retry_budget_s=experiment.tracking.retry_budget_s,
+            max_queued_rows=experiment.tracking.max_queued_rows,
         )
         say(f"MLflow run {tracker.run_id} in experiment "
             f"'{experiment.tracking.experiment}' at {redact_uri(uri)}")
