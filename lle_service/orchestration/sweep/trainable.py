@@ -38,8 +38,10 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
                 max_results=1,
             )
             run_id = runs[0].info.run_id if runs else None
+    queue = {"retry_budget_s": experiment.tracking.retry_budget_s,
+             "max_queued_rows": experiment.tracking.max_queued_rows}
     if run_id is not None:
-        return RunTracker.attach(uri=tracking_uri, run_id=run_id)
+        return RunTracker.attach(uri=tracking_uri, run_id=run_id, **queue)
     return RunTracker(
         uri=tracking_uri,
         experiment=experiment.tracking.experiment,
@@ -47,7 +49,27 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
         params=run_params(experiment),
         tags={**run_tags(experiment, tracking_uri), "sweep_id": sweep_id, "trial_id": trial_id},
         resolved_yaml=experiment.resolved_yaml(),
+        **queue,
     )
+
+
+#: MLflow's limit on a tag value's length.
+_MAX_TAG_VALUE = 8000
+
+
+def node_tags(previous_nodes: str | None) -> dict[str, str]:
+    """Where this attempt of a trial runs (issue 14): the Ray node id and IP, the host
+    name, and ``ray.node_history``, the node ids of every attempt so far in order (a trial
+    restored on another node appends that node)."""
+    import socket
+
+    import ray
+
+    node_id = ray.get_runtime_context().get_node_id()
+    history = ",".join([n for n in (previous_nodes or "").split(",") if n] + [node_id])
+    return {"ray.node_id": node_id, "ray.node_ip": ray.util.get_node_ip_address(),
+            "ray.hostname": socket.gethostname(),
+            "ray.node_history": history[-_MAX_TAG_VALUE:].lstrip(",")}
 
 
 def _tune_result(row: dict[str, float], loop: Any, run_id: str | None) -> dict[str, Any]:
@@ -90,7 +112,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     from lle_service.builder import build_algorithm_config, seed_everything
     from lle_service.checkpoints import write_checkpoint_metadata
     from lle_service.orchestration.training import LoopState, TrainingLoop
-    from lle_service.tracking import redact_uri
+    from lle_service.tracking import TrackingUnavailable, redact_uri
 
     meta = config["sweep"]
     _label, experiment = trial_experiment(config)
@@ -115,7 +137,9 @@ def sweep_trainable(config: dict[str, Any]) -> None:
             tracker = _trial_run(meta["tracking_uri"], meta["sweep_id"], trial_id,
                                  experiment, run_id)
             run_id = tracker.run_id
-            tracker.set_tags({"tune.trial_name": tune.get_context().get_trial_name()})
+            previous = tracker.client.get_run(run_id).data.tags.get("ray.node_history")
+            tracker.set_tags({"tune.trial_name": tune.get_context().get_trial_name(),
+                              **node_tags(previous)})
             if checkpoint is not None:
                 tracker.set_tags({"tune.num_restores": restores,
                                   "tune.restored_from_env_steps": state.steps})
@@ -154,7 +178,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     except BaseException as err:
         # Not FAILED yet: Tune may retry the trial from its checkpoint. The driver marks
         # the run FAILED once the trial has no retries left (_MlflowStatus).
-        if tracker:
+        if tracker and not isinstance(err, TrackingUnavailable):
             try:
                 tracker.set_tags({"tune.last_error": describe_error(err)})
             except Exception:  # noqa: BLE001 - the original error matters more
