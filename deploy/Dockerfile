@@ -1,10 +1,12 @@
 # The lle-service image: the pinned stack (pyproject.toml + requirements.lock) and the project,
 # for every node of a Ray cluster (cluster launcher, KubeRay) and for `ray job submit`.
-# Build from the repository root:
+# Build from the repository root (the build context is what Dockerfile.dockerignore lets in):
 #   docker build -f deploy/Dockerfile -t lle-service:0.1.0-ray2.60.0 .
 # GPU nodes: --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu128 (a CUDA build of
 # the same torch version; the pins stay the same).
-FROM python:3.11-slim
+# The base image is pinned by exact version tag; pin it by digest in your registry mirror
+# (deploy/README.md, "Images": how to get the digest).
+FROM python:3.11.14-slim-bookworm
 
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 ENV PYTHONUNBUFFERED=1 \
@@ -26,10 +28,13 @@ COPY rllib_models ./rllib_models
 COPY tune_configs ./tune_configs
 
 # torch from the CPU (or the chosen CUDA) index at the locked version, then the project with
-# every dependency at its requirements.lock version (the `pip -c` install of `make setup`).
+# every dependency at its requirements.lock version (the `pip -c` install of `make setup`)
+# and the `aws` extra: boto3, which the cluster launcher's autoscaler on the head imports
+# to start AWS workers (without it no worker ever starts while the head has CPU: 0).
 RUN pip install "pip==26.3" \
  && pip install --index-url "${TORCH_INDEX}" "torch==$(sed -n 's/^torch==//p' requirements.lock)" \
- && pip install -c requirements.lock . \
+ && pip install -c requirements.lock ".[aws]" \
+ && python -c "import boto3, ray.autoscaler._private.aws.node_provider" \
  && lle-service validate tune_configs/*.yaml
 
 USER ray

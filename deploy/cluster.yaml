@@ -7,6 +7,11 @@
 #   lle-service submit tune_configs/paper_robosuite.yaml --address http://127.0.0.1:8265 \
 #       --tracking-uri http://MLFLOW_HOST:5000 --storage s3://BUCKET/ray_results
 #   ray down deploy/cluster.yaml
+# The autoscaler runs on the head, inside the image's container, and starts the AWS workers
+# through boto3: the image installs it (the project's `aws` extra, deploy/Dockerfile). It
+# reaches the head's GCS with the same token (RAY_AUTH_MODE=token, ~/.ray/auth_token).
+# The dashboard listens on the head's loopback only: reach it through `ray dashboard`'s SSH
+# tunnel. Pulling the image from a private registry: deploy/README.md.
 cluster_name: lle-service
 
 max_workers: 16
@@ -70,7 +75,7 @@ worker_setup_commands: []
 head_start_ray_commands:
   - ray stop
   - >-
-    RAY_AUTH_MODE=token ray start --head --port=6379 --dashboard-host=0.0.0.0
+    RAY_AUTH_MODE=token ray start --head --port=6379 --dashboard-host=127.0.0.1
     --object-manager-port=8076 --autoscaling-config=~/ray_bootstrap_config.yaml
     --disable-usage-stats
 

@@ -2,6 +2,10 @@
 # and deletes the cluster when the sweep ends. The sweep files come with the image
 # (/home/ray/lle-service/tune_configs); checkpoints go to shared storage, so a new RayJob
 # with `--resume` appended continues an interrupted sweep.
+# Needs the KubeRay operator v1.6.0 or newer (rayClusterSpec.authOptions.secretName): with
+# token auth configured there, KubeRay also gives the token to the submitter pod and to
+# its own job-status client, so the job's status checks pass the token check.
+# Checked against the v1.6.2 CRDs in deploy/kuberay/crds/ by tests/test_deploy.py.
 #   kubectl apply -f deploy/kuberay/rayjob.yaml
 #   kubectl logs -f job/lle-paper-robosuite      # the submitter pod follows the sweep's logs
 apiVersion: ray.io/v1
@@ -21,38 +25,44 @@ spec:
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 3600
   submissionMode: K8sJobMode
-  # The submitter pod runs `ray job submit` against the head: it needs the token too.
   submitterPodTemplate:
     spec:
       restartPolicy: Never
+      imagePullSecrets: [{name: lle-service-registry}]
       containers:
         - name: ray-job-submitter
           image: ghcr.io/OWNER/lle-service:0.1.0-ray2.60.0
-          env:
-            - name: RAY_AUTH_MODE
-              value: token
-            - name: RAY_AUTH_TOKEN
-              valueFrom:
-                secretKeyRef: {name: lle-service-ray-token, key: token}
   rayClusterSpec:
     rayVersion: "2.60.0"
+    authOptions:
+      mode: token
+      secretName: lle-service-ray-token
     enableInTreeAutoscaling: true
+    autoscalerOptions:
+      upscalingMode: Default
+      idleTimeoutSeconds: 300
+      resources:
+        requests: {cpu: 500m, memory: 512Mi}
+        limits: {cpu: 500m, memory: 512Mi}
     headGroupSpec:
       rayStartParams:
-        dashboard-host: "0.0.0.0"
         num-cpus: "0"
         disable-usage-stats: "true"
       template:
         spec:
+          imagePullSecrets: [{name: lle-service-registry}]
           containers:
             - name: ray-head
               image: ghcr.io/OWNER/lle-service:0.1.0-ray2.60.0
-              env:
-                - name: RAY_AUTH_MODE
-                  value: token
-                - name: RAY_AUTH_TOKEN
+              env: &ray-env
+                - name: MLFLOW_TRACKING_USERNAME
                   valueFrom:
-                    secretKeyRef: {name: lle-service-ray-token, key: token}
+                    secretKeyRef: {name: lle-service-mlflow-client, key: username}
+                - name: MLFLOW_TRACKING_PASSWORD
+                  valueFrom:
+                    secretKeyRef: {name: lle-service-mlflow-client, key: password}
+              envFrom: &s3-env
+                - secretRef: {name: lle-service-s3, optional: true}
               ports:
                 - {containerPort: 6379, name: gcs-server}
                 - {containerPort: 8265, name: dashboard}
@@ -67,15 +77,12 @@ spec:
         rayStartParams: {}
         template:
           spec:
+            imagePullSecrets: [{name: lle-service-registry}]
             containers:
               - name: ray-worker
                 image: ghcr.io/OWNER/lle-service:0.1.0-ray2.60.0
-                env:
-                  - name: RAY_AUTH_MODE
-                    value: token
-                  - name: RAY_AUTH_TOKEN
-                    valueFrom:
-                      secretKeyRef: {name: lle-service-ray-token, key: token}
+                env: *ray-env
+                envFrom: *s3-env
                 resources:
                   requests: {cpu: "16", memory: 64Gi}
                   limits: {cpu: "16", memory: 64Gi}
