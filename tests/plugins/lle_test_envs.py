@@ -6,10 +6,19 @@
 failures (one line each, written before raising): with ``fail_times: 1`` the retried trial
 (a new process, restored from its checkpoint) runs through; with a large one it fails
 every attempt.
+
+``ProbePendulum-v1``: Pendulum-v1 with hooks for the cluster fault tests (issue 14):
+``step_sleep_s`` paces a trial in wall time without using CPU; ``pid_file`` gets one line
+``<pid> <node ip>`` per env built (so a test finds, and can SIGKILL, the trial's process);
+``kill_in_checkpoint`` SIGKILLs the trial's process halfway through uploading its
+``kill_in_checkpoint``-th checkpoint to Tune's storage (once per ``pid_file``: the
+restored attempt runs through).
 """
 
 from __future__ import annotations
 
+import os
+import signal
 from pathlib import Path
 
 import gymnasium as gym
@@ -62,6 +71,87 @@ try:
         default_horizon=None,
         description="Test only: Pendulum-v1 that fails once at fail_at_step.",
         factory=_make,
+    ))
+except ValueError:  # imported twice in one process
+    pass
+
+
+class ProbeOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    step_sleep_s: float = Field(0.0, description="Seconds slept per env step.")
+    pid_file: str = Field("", description="File getting '<pid> <node ip>' per env built.")
+    kill_in_checkpoint: int = Field(0, description="SIGKILL the process halfway through "
+                                    "persisting its n-th Tune checkpoint (0 = never).")
+
+
+class ProbeWrapper(gym.Wrapper):
+    def __init__(self, env: gym.Env, options: ProbeOptions):
+        super().__init__(env)
+        self._sleep = options.step_sleep_s
+
+    def step(self, action):
+        if self._sleep:
+            import time
+
+            time.sleep(self._sleep)
+        return self.env.step(action)
+
+
+def _kill_in_checkpoint(n: int, marker: Path) -> None:
+    """Patch Ray Train's copy of a checkpoint into the storage (what ``tune.report`` with a
+    checkpoint calls): the n-th checkpoint this process persists gets half of its files,
+    then the process SIGKILLs itself; once per marker file, which records it."""
+    from ray.train._internal import storage
+
+    original = storage._pyarrow_fs_copy_files
+    if getattr(original, "_lle_probe", False):
+        return
+    calls = {"n": 0}
+
+    def copy(source, destination, **kwargs):
+        if not str(destination).rstrip("/").split("/")[-1].startswith("checkpoint_"):
+            return original(source, destination, **kwargs)  # a download, experiment files
+        calls["n"] += 1
+        if calls["n"] != n or (marker.exists() and "killed" in marker.read_text()):
+            return original(source, destination, **kwargs)
+        import shutil
+        import tempfile
+
+        files = sorted(p for p in Path(source).rglob("*") if p.is_file())
+        half = tempfile.mkdtemp(prefix="probe-half-")
+        for path in files[: max(1, len(files) // 2)]:
+            target = Path(half) / path.relative_to(source)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, target)
+        original(half, destination, **kwargs)
+        with marker.open("a") as f:
+            f.write(f"killed {os.getpid()} in checkpoint {destination} after "
+                    f"{max(1, len(files) // 2)} of {len(files)} files\n")
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    copy._lle_probe = True
+    storage._pyarrow_fs_copy_files = copy
+
+
+def _make_probe(options: ProbeOptions, horizon, seed):
+    if options.pid_file:
+        import ray
+
+        ip = ray.util.get_node_ip_address() if ray.is_initialized() else "-"
+        with open(options.pid_file, "a") as f:
+            f.write(f"{os.getpid()} {ip}\n")
+        if options.kill_in_checkpoint:
+            _kill_in_checkpoint(options.kill_in_checkpoint,
+                                Path(options.pid_file + ".checkpoint-kill"))
+    return ProbeWrapper(make_gymnasium_env("Pendulum-v1", None, horizon, seed), options)
+
+
+try:
+    register_env_spec(EnvSpec(
+        name="ProbePendulum-v1", family="gymnasium", options_model=ProbeOptions,
+        default_horizon=None,
+        description="Test only: Pendulum-v1 with pacing, pid and checkpoint-kill hooks.",
+        factory=_make_probe,
     ))
 except ValueError:  # imported twice in one process
     pass
