@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +73,26 @@ def node_tags(previous_nodes: str | None) -> dict[str, str]:
             "ray.node_history": history[-_MAX_TAG_VALUE:].lstrip(",")}
 
 
+class Overhead:
+    """Seconds a trial spends outside training (issue 14; benchmarks/orchestration.py):
+    building the algorithm (env runners, module, learner, restore), setting up its MLflow
+    run, reporting to Tune, writing checkpoints; next to the seconds inside the training
+    loop. Reported with every Tune result under ``overhead/``."""
+
+    def __init__(self) -> None:
+        self.started_at = time.time()  # when the trial's process entered the trainable
+        self.seconds: dict[str, float] = {"build": 0.0, "tracking_setup": 0.0, "report": 0.0,
+                                          "checkpoint": 0.0, "train": 0.0}
+        self.checkpoints = 0
+
+    def add(self, what: str, since: float) -> None:
+        self.seconds[what] += time.perf_counter() - since
+
+    def result(self) -> dict[str, float]:
+        return {"overhead/started_at": self.started_at, "overhead/checkpoints": self.checkpoints,
+                **{f"overhead/{k}_s": round(v, 4) for k, v in self.seconds.items()}}
+
+
 def _tune_result(row: dict[str, float], loop: Any, run_id: str | None) -> dict[str, Any]:
     """What Tune shows and stores per iteration: a summary (MLflow has every metric). The
     keys are the progress table's columns: Tune shows ``episode_reward_mean`` as 'reward'
@@ -114,6 +135,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     from lle_service.orchestration.training import LoopState, TrainingLoop
     from lle_service.tracking import TrackingUnavailable, redact_uri
 
+    overhead = Overhead()
     meta = config["sweep"]
     _label, experiment = trial_experiment(config)
     trial_id = tune.get_context().get_trial_id()
@@ -123,6 +145,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     algo_config.training(store_buffer_in_checkpoints=bool(meta["store_buffer"]))
 
     checkpoint = tune.get_checkpoint()
+    t0 = time.perf_counter()
     algo = algo_config.build_algo()
     tracker = None
     try:
@@ -133,6 +156,8 @@ def sweep_trainable(config: dict[str, Any]) -> None:
                 algo.restore_from_path(path)
             state, run_id = LoopState.from_dict(saved["loop"]), saved["run_id"]
             restores = int(saved.get("restores", 0)) + 1
+        overhead.add("build", t0)
+        t0 = time.perf_counter()
         if experiment.tracking.enabled:
             tracker = _trial_run(meta["tracking_uri"], meta["sweep_id"], trial_id,
                                  experiment, run_id)
@@ -144,15 +169,19 @@ def sweep_trainable(config: dict[str, Any]) -> None:
                 tracker.set_tags({"tune.num_restores": restores,
                                   "tune.restored_from_env_steps": state.steps})
         log_after = tracker.max_logged_step() if tracker else -1
+        overhead.add("tracking_setup", t0)
         loop = TrainingLoop(experiment, algo, tracker=tracker, state=state,
                             log_after_step=log_after)
         every = int(meta["checkpoint_every"])
 
         def report(row: dict[str, float], with_checkpoint: bool) -> None:
-            result = _tune_result(row, loop, run_id)
+            t0 = time.perf_counter()
+            result = {**_tune_result(row, loop, run_id), **overhead.result()}
             if not with_checkpoint:
                 tune.report(result)
+                overhead.add("report", t0)
                 return
+            overhead.checkpoints += 1
             with tempfile.TemporaryDirectory(prefix="lle-ckpt-") as tmp:
                 algo.save_to_path(tmp)
                 write_checkpoint_metadata(
@@ -164,11 +193,15 @@ def sweep_trainable(config: dict[str, Any]) -> None:
                 if loop.done and tracker and experiment.tracking.log_checkpoint:
                     tracker.log_artifacts(tmp, "checkpoint")
                 tune.report(result, checkpoint=tune.Checkpoint.from_directory(tmp))
+            overhead.add("checkpoint", t0)
 
         rows = 0
+        t0 = time.perf_counter()
         for row in loop.iterations():
+            overhead.add("train", t0)
             rows += 1
             report(row, loop.done or loop.state.iterations % every == 0)
+            t0 = time.perf_counter()
         if rows == 0:  # restored from the final checkpoint: nothing left to train
             report({"env_steps": loop.state.steps, "updates": loop.state.updates,
                     "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True)
