@@ -114,10 +114,10 @@ def mlflow_server(tmp_path_factory):
     server.stop()
 
 
-@pytest.fixture()
+@pytest.fixture(scope="module")
 def restartable_mlflow(tmp_path_factory):
-    """An `mlflow server` of the test's own (local artifacts) that the test may stop and
-    start again on the same port; yields the ``MlflowServer``."""
+    """An `mlflow server` of the module's own (local artifacts) that its tests stop and
+    start again on the same port (each leaves it running); yields the ``MlflowServer``."""
     root = tmp_path_factory.mktemp("mlflow-outage")
     server = MlflowServer(root, str(root / "artifacts"))
     server.start()

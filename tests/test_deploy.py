@@ -83,9 +83,17 @@ def test_vendored_crds_are_the_upstream_files():
                                        "v1.6.2/"), entry["url"]
 
 
+@functools.lru_cache(maxsize=None)
+def crd_validator(kind: str):
+    """A validator of ``kind``'s schema, built once (``jsonschema.validate`` would check
+    the 1 MB schema itself on every call)."""
+    schema = crd_schema(kind)
+    return jsonschema.validators.validator_for(schema)(schema)
+
+
 def validate_custom_resource(doc: dict) -> None:
     assert doc["apiVersion"] == "ray.io/v1"
-    jsonschema.validate(doc, crd_schema(doc["kind"]))
+    crd_validator(doc["kind"]).validate(doc)
 
 
 def test_crd_schema_check_catches_what_kuberay_rejects():

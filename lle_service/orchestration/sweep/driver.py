@@ -165,10 +165,17 @@ def run_sweep(
             "env_steps": metrics.get("timesteps_total"),
             "train_return": _finite(metrics.get("episode_reward_mean")),
             "eval_return": _finite(metrics.get("eval_return")),
-            "error": str(result.error).splitlines()[0][:300] if result.error else None,
+            "error": _error_line(result.error) if result.error else None,
         })
     return SweepResult(sweep_id=sweep_id, experiment_path=experiment_path,
                        tracking_uri=redact_uri(uri), trials=trials)
+
+
+def _error_line(error: BaseException) -> str:
+    """The line that says what went wrong: Ray wraps a trial's exception in a RayTaskError
+    whose first line is the actor's address and whose last is the original ``Type: msg``."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return (lines[-1] if lines else type(error).__name__)[:500]
 
 
 def _finite(value: Any) -> float | None:
