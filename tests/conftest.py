@@ -352,10 +352,11 @@ class RayCluster:
         dirs = [temp_dir, tmp] + ([] if name == "head" else [str(home)])
         return RayNode(name, proc, mark, log, dirs)
 
-    def _wait_alive(self, node: RayNode, is_head: bool, timeout_s: float = 240,
+    def _wait_alive(self, node: RayNode, is_head: bool, timeout_s: float = 180,
                     before: frozenset[str] | set[str] = frozenset()) -> bool:
         """Wait until the cluster lists ``node`` ALIVE (sets its node id); False if its
-        `ray start` exited first."""
+        `ray start` exited first or it is not listed in time (a raylet that died waiting
+        for its agents leaves `ray start` waiting for minutes)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if node.proc.poll() is not None:
@@ -370,7 +371,7 @@ class RayCluster:
                 node.node_id = new[0]["node_id"]
                 return True
             time.sleep(1)
-        raise RuntimeError(f"{node.name} did not join:\n{node.log.read_text()[-5000:]}")
+        return False
 
     def add_worker(self) -> RayNode:
         """Start one more worker node (1 CPU) and wait until the cluster lists it alive."""

@@ -38,14 +38,21 @@ TINY = {
 }
 
 
+PLUGINS = Path(__file__).resolve().parent / "plugins"
+
+
 def client_env(tmp_path: Path, token: str) -> dict[str, str]:
-    """A user's shell on another machine: its own HOME, the head's token, no S3 access."""
+    """A user's shell on another machine: its own HOME, the head's token, no S3 access; the
+    test env plugin installed (`submit` validates the sweep here first)."""
     home = tmp_path / "client-home"
     home.mkdir(exist_ok=True)
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("RAY_", "AWS_", "MLFLOW_"))}
     env.update(HOME=str(home), RAY_AUTH_TOKEN=token, RAY_DISABLE_USAGE_STATS="1",
-               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(PLUGINS),
+                                                        os.environ.get("PYTHONPATH")])),
+               LLE_SERVICE_ENV_PLUGINS="lle_test_envs")
     return env
 
 
@@ -112,13 +119,14 @@ def faulty_sweep(ray_cluster, mlflow_s3_server, s3_server, tmp_path_factory):
     sweep = tmp / "cluster.yaml"
     sweep.write_text(yaml.safe_dump({
         "name": name,
-        "base": {**TINY, "env": {"name": "ProbePendulum-v1"}, "stop": {"env_steps": 600}},
-        "grid": {"variants": [
+        "base": {**TINY, "stop": {"env_steps": 800}},
+        "grid": {"env": [
             # dies halfway through writing its 2nd checkpoint (200 env steps)
-            {"env.options.pid_file": str(write_kill), "env.options.kill_in_checkpoint": 2},
+            {"name": "ProbePendulum-v1",
+             "options": {"pid_file": str(write_kill), "kill_in_checkpoint": 2}},
             # SIGKILLed by this fixture once MLflow shows 200 env steps (paced: >= 24 s)
-            {"env.options.pid_file": str(sigkill), "env.options.step_sleep_s": 0.03,
-             "stop.env_steps": 800},
+            {"name": "ProbePendulum-v1",
+             "options": {"pid_file": str(sigkill), "step_sleep_s": 0.03}},
         ]},
         "checkpoint": {"every_iterations": 1},
         "max_failures": 1,
@@ -165,13 +173,14 @@ def test_one_finished_mlflow_run_per_trial(faulty_sweep):
 def test_trials_ran_on_worker_nodes_and_say_which(faulty_sweep, ray_cluster):
     head = ray_cluster.head_node_id
     workers = {w.node_id for w in ray_cluster.workers}
+    node_ips = {n["node_id"]: n["node_ip"] for n in ray_cluster.nodes()}
     for run in faulty_sweep["runs"]:
         tags = run.data.tags
         history = tags["ray.node_history"].split(",")
         assert len(history) == 2, history  # first attempt and the restored one
         assert tags["ray.node_id"] == history[-1]
         assert set(history) <= workers and head not in history, (history, workers, head)
-        assert tags["ray.node_ip"] == "127.0.0.1" and tags["ray.hostname"]
+        assert tags["ray.node_ip"] == node_ips[history[-1]] and tags["ray.hostname"]
     # Both workers have 1 CPU and the trials ran at the same time: one on each.
     first = {r.data.tags["ray.node_history"].split(",")[0] for r in faulty_sweep["runs"]}
     assert first == workers
@@ -221,7 +230,9 @@ def test_sigkilled_trial_process_restarts_from_its_checkpoint_in_the_same_run(fa
     restored_at = assert_restored_once_without_gaps_or_duplicates(
         faulty_sweep["client"], run, 800)
     assert restored_at >= 100  # a checkpoint, not from scratch
-    first, second = pids(faulty_sweep["sigkill_pids"])[:2]
+    attempts = list(dict.fromkeys(pids(faulty_sweep["sigkill_pids"])))  # env builds -> pids
+    assert len(attempts) == 2, attempts
+    first, second = attempts
     assert first == faulty_sweep["victim"] and second != first
     with pytest.raises(ProcessLookupError):
         os.kill(first, 0)
@@ -237,9 +248,9 @@ def test_kill_during_a_checkpoint_write_restores_the_previous_checkpoint(faulty_
     assert 0 < written < total  # the process died with the checkpoint half written
     # The restore used checkpoint_000000 (100 env steps), the last complete one.
     restored_at = assert_restored_once_without_gaps_or_duplicates(
-        faulty_sweep["client"], run, 600)
+        faulty_sweep["client"], run, 800)
     assert restored_at == 100
-    assert len(pids(faulty_sweep["write_kill_pids"])) == 2
+    assert len(set(pids(faulty_sweep["write_kill_pids"]))) == 2  # the killed one, the retry
 
 
 # --------------------------------------------------------------------------------------

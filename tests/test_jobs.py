@@ -110,7 +110,8 @@ def test_staged_working_dir_and_runtime_env(tmp_path):
     dest.mkdir()
     rel = stage_working_dir(outside, dest)
     assert rel == "submitted/my_sweep.yaml" and (dest / rel).exists()
-    for name in ("lle_service/sweep.py", "rllib_models/sac_algorithm.py", "pyproject.toml",
+    for name in ("lle_service/orchestration/sweep/driver.py", "rllib_models/sac_algorithm.py",
+                 "pyproject.toml",
                  "requirements.lock", "tune_configs/quickstart_sweep.yaml"):
         assert (dest / name).exists(), name
     assert not list(dest.rglob("__pycache__")) and not (dest / ".venv").exists()

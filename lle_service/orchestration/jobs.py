@@ -36,7 +36,7 @@ _TERMINAL = ("SUCCEEDED", "FAILED", "STOPPED")
 
 
 def project_root() -> Path:
-    return Path(__file__).resolve().parents[1]
+    return Path(__file__).resolve().parents[2]  # lle_service/orchestration/jobs.py
 
 
 def pinned_requirements(root: Path | None = None) -> list[str]:
