@@ -121,10 +121,11 @@ def faulty_sweep(ray_cluster, mlflow_s3_server, s3_server, tmp_path_factory):
         "name": name,
         "base": {**TINY, "stop": {"env_steps": 800}},
         "grid": {"env": [
-            # dies halfway through writing its 2nd checkpoint (200 env steps)
+            # dies halfway through writing its 2nd checkpoint (300 env steps; the first
+            # iteration covers the 200 warm-up steps)
             {"name": "ProbePendulum-v1",
              "options": {"pid_file": str(write_kill), "kill_in_checkpoint": 2}},
-            # SIGKILLed by this fixture once MLflow shows 200 env steps (paced: >= 24 s)
+            # SIGKILLed by this fixture once MLflow shows 400 env steps (paced: >= 24 s)
             {"name": "ProbePendulum-v1",
              "options": {"pid_file": str(sigkill), "step_sleep_s": 0.03}},
         ]},
@@ -137,15 +138,17 @@ def faulty_sweep(ray_cluster, mlflow_s3_server, s3_server, tmp_path_factory):
     proc = submit(ray_cluster, sweep, mlflow_s3_server.uri, storage, tmp, job)
     log = tmp / f"{job}.log"
 
-    def sigkill_run_at_200():
+    def sigkill_run_at_400():
+        # A row at 400 means the trial's report of 300 returned: Tune has the results
+        # (and checkpoints) of 200 and 300 (a report blocks until the driver fetched it).
         client, found = runs(mlflow_s3_server.uri, name)
         for run in found:
             if run.data.params.get("env.options.pid_file") == str(sigkill):
                 steps = steps_of(client, run.info.run_id)
-                return run.info.run_id if steps and steps[-1] >= 200 else None
+                return run.info.run_id if steps and steps[-1] >= 400 else None
         return None
 
-    wait_for("200 env steps of the paced trial", sigkill_run_at_200, proc, log)
+    wait_for("400 env steps of the paced trial", sigkill_run_at_400, proc, log)
     victim = pids(sigkill)[0]
     os.kill(victim, signal.SIGKILL)
     killed_at = time.monotonic() - t0
@@ -220,7 +223,7 @@ def assert_restored_once_without_gaps_or_duplicates(client, run, total: int) -> 
     assert tags["tune.num_failures"] == "1" and tags["tune.num_restores"] == "1", tags
     steps = steps_of(client, run.info.run_id)
     assert steps == sorted(set(steps)), f"duplicate or unordered env steps: {steps}"
-    assert steps[0] == 100 and steps[-1] >= total
+    assert steps[0] == 200 and steps[-1] >= total  # the first iteration: 200 warm-up steps
     assert all(b - a <= 300 for a, b in zip(steps, steps[1:])), steps  # 200: buffer refill
     return int(tags["tune.restored_from_env_steps"])
 
@@ -229,7 +232,7 @@ def test_sigkilled_trial_process_restarts_from_its_checkpoint_in_the_same_run(fa
     run = faulty_sweep["sigkill"]
     restored_at = assert_restored_once_without_gaps_or_duplicates(
         faulty_sweep["client"], run, 800)
-    assert restored_at >= 100  # a checkpoint, not from scratch
+    assert restored_at >= 200  # a checkpoint, not from scratch
     attempts = list(dict.fromkeys(pids(faulty_sweep["sigkill_pids"])))  # env builds -> pids
     assert len(attempts) == 2, attempts
     first, second = attempts
@@ -246,10 +249,10 @@ def test_kill_during_a_checkpoint_write_restores_the_previous_checkpoint(faulty_
     assert line.startswith("killed") and "checkpoint_000001" in line, line
     written, total = map(int, re.search(r"after (\d+) of (\d+) files", line).groups())
     assert 0 < written < total  # the process died with the checkpoint half written
-    # The restore used checkpoint_000000 (100 env steps), the last complete one.
+    # The restore used checkpoint_000000 (200 env steps), the last complete one.
     restored_at = assert_restored_once_without_gaps_or_duplicates(
         faulty_sweep["client"], run, 800)
-    assert restored_at == 100
+    assert restored_at == 200
     assert len(set(pids(faulty_sweep["write_kill_pids"]))) == 2  # the killed one, the retry
 
 
@@ -282,12 +285,12 @@ def test_mlflow_outage_loses_no_metric_or_fails_the_trial_with_one_line(
                   tmp_path, job)
     log = tmp_path / f"{job}.log"
 
-    def both_at_200():
+    def both_at_300():
         client, found = runs(server.uri, name)
         return len(found) == 2 and all(
-            (steps := steps_of(client, r.info.run_id)) and steps[-1] >= 200 for r in found)
+            (steps := steps_of(client, r.info.run_id)) and steps[-1] >= 300 for r in found)
 
-    wait_for("200 env steps of both trials", both_at_200, proc, log)
+    wait_for("300 env steps of both trials", both_at_300, proc, log)
     down_ms = int(time.time() * 1000)
     server.stop()
     time.sleep(30)
@@ -303,7 +306,7 @@ def test_mlflow_outage_loses_no_metric_or_fails_the_trial_with_one_line(
 
     assert kept.info.status == "FINISHED"
     steps = steps_of(client, kept.info.run_id)
-    assert steps == list(range(100, 1401, 100)), steps  # every row, once
+    assert steps == list(range(200, 1401, 100)), steps  # every row, once
     rows = client.get_metric_history(kept.info.run_id, "env_steps")
     during = [m.step for m in rows if down_ms <= m.timestamp <= up_ms]
     assert len(during) >= 3, (during, down_ms, up_ms)  # logged while down, arrived later
@@ -317,7 +320,7 @@ def test_mlflow_outage_loses_no_metric_or_fails_the_trial_with_one_line(
     assert m, error
     first_lost, last_lost = int(m.group(1)), int(m.group(2))
     logged = steps_of(client, gave_up.info.run_id)
-    assert logged == list(range(100, logged[-1] + 1, 100))  # no hole before the outage
+    assert logged == list(range(200, logged[-1] + 1, 100))  # no hole before the outage
     assert first_lost == logged[-1] + 100 and last_lost >= first_lost  # the rest is named
     assert "\n" not in error.strip()
     assert "were not logged" in output  # the same line reaches the user's terminal
@@ -346,13 +349,13 @@ def test_worker_node_killed_mid_trial_resumes_on_another_node(ray_cluster, mlflo
                   f"s3://{s3_server['bucket']}/tune", tmp_path, job)
     log = tmp_path / f"{job}.log"
 
-    def node_at_200():
+    def node_at_400():  # Tune has two checkpoints by then (see the SIGKILL fixture)
         client, found = runs(mlflow_s3_server.uri, name)
-        if found and (steps := steps_of(client, found[0].info.run_id)) and steps[-1] >= 200:
+        if found and (steps := steps_of(client, found[0].info.run_id)) and steps[-1] >= 400:
             return found[0].data.tags["ray.node_id"]
         return None
 
-    node_id = wait_for("200 env steps", node_at_200, proc, log)
+    node_id = wait_for("400 env steps", node_at_400, proc, log)
     lost = ray_cluster.worker(node_id)
     ray_cluster.kill_worker(lost)  # raylet, agents, the trial's process: all at once
     survivors = {w.node_id for w in ray_cluster.workers}
@@ -372,4 +375,4 @@ def test_worker_node_killed_mid_trial_resumes_on_another_node(ray_cluster, mlflo
     assert history[0] == node_id and len(history) == 2 and history[1] != node_id
     assert history[1] in survivors
     restored_at = assert_restored_once_without_gaps_or_duplicates(client, run, 800)
-    assert restored_at >= 100
+    assert restored_at >= 200
