@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -38,8 +39,10 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
                 max_results=1,
             )
             run_id = runs[0].info.run_id if runs else None
+    queue = {"retry_budget_s": experiment.tracking.retry_budget_s,
+             "max_queued_rows": experiment.tracking.max_queued_rows}
     if run_id is not None:
-        return RunTracker.attach(uri=tracking_uri, run_id=run_id)
+        return RunTracker.attach(uri=tracking_uri, run_id=run_id, **queue)
     return RunTracker(
         uri=tracking_uri,
         experiment=experiment.tracking.experiment,
@@ -47,7 +50,47 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
         params=run_params(experiment),
         tags={**run_tags(experiment, tracking_uri), "sweep_id": sweep_id, "trial_id": trial_id},
         resolved_yaml=experiment.resolved_yaml(),
+        **queue,
     )
+
+
+#: MLflow's limit on a tag value's length.
+_MAX_TAG_VALUE = 8000
+
+
+def node_tags(previous_nodes: str | None) -> dict[str, str]:
+    """Where this attempt of a trial runs (issue 14): the Ray node id and IP, the host
+    name, and ``ray.node_history``, the node ids of every attempt so far in order (a trial
+    restored on another node appends that node)."""
+    import socket
+
+    import ray
+
+    node_id = ray.get_runtime_context().get_node_id()
+    history = ",".join([n for n in (previous_nodes or "").split(",") if n] + [node_id])
+    return {"ray.node_id": node_id, "ray.node_ip": ray.util.get_node_ip_address(),
+            "ray.hostname": socket.gethostname(),
+            "ray.node_history": history[-_MAX_TAG_VALUE:].lstrip(",")}
+
+
+class Overhead:
+    """Seconds a trial spends outside training (issue 14; benchmarks/orchestration.py):
+    building the algorithm (env runners, module, learner, restore), setting up its MLflow
+    run, reporting to Tune, writing checkpoints; next to the seconds inside the training
+    loop. Reported with every Tune result under ``overhead/``."""
+
+    def __init__(self) -> None:
+        self.started_at = time.time()  # when the trial's process entered the trainable
+        self.seconds: dict[str, float] = {"build": 0.0, "tracking_setup": 0.0, "report": 0.0,
+                                          "checkpoint": 0.0, "train": 0.0}
+        self.checkpoints = 0
+
+    def add(self, what: str, since: float) -> None:
+        self.seconds[what] += time.perf_counter() - since
+
+    def result(self) -> dict[str, float]:
+        return {"overhead/started_at": self.started_at, "overhead/checkpoints": self.checkpoints,
+                **{f"overhead/{k}_s": round(v, 4) for k, v in self.seconds.items()}}
 
 
 def _tune_result(row: dict[str, float], loop: Any, run_id: str | None) -> dict[str, Any]:
@@ -102,9 +145,10 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     from lle_service.builder import build_algorithm_config, seed_everything
     from lle_service.checkpoints import write_checkpoint_files
     from lle_service.orchestration.training import LoopState, TrainingLoop
-    from lle_service.tracking import redact_uri
+    from lle_service.tracking import TrackingUnavailable, redact_uri
 
     quiet_trial_logs()
+    overhead = Overhead()
     meta = config["sweep"]
     _label, experiment = trial_experiment(config)
     trial_id = tune.get_context().get_trial_id()
@@ -114,6 +158,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     algo_config.training(store_buffer_in_checkpoints=bool(meta["store_buffer"]))
 
     checkpoint = tune.get_checkpoint()
+    t0 = time.perf_counter()
     algo = algo_config.build_algo()
     tracker = None
     try:
@@ -124,24 +169,32 @@ def sweep_trainable(config: dict[str, Any]) -> None:
                 algo.restore_from_path(path)
             state, run_id = LoopState.from_dict(saved["loop"]), saved["run_id"]
             restores = int(saved.get("restores", 0)) + 1
+        overhead.add("build", t0)
+        t0 = time.perf_counter()
         if experiment.tracking.enabled:
             tracker = _trial_run(meta["tracking_uri"], meta["sweep_id"], trial_id,
                                  experiment, run_id)
             run_id = tracker.run_id
-            tracker.set_tags({"tune.trial_name": tune.get_context().get_trial_name()})
+            previous = tracker.client.get_run(run_id).data.tags.get("ray.node_history")
+            tracker.set_tags({"tune.trial_name": tune.get_context().get_trial_name(),
+                              **node_tags(previous)})
             if checkpoint is not None:
                 tracker.set_tags({"tune.num_restores": restores,
                                   "tune.restored_from_env_steps": state.steps})
         log_after = tracker.max_logged_step() if tracker else -1
+        overhead.add("tracking_setup", t0)
         loop = TrainingLoop(experiment, algo, tracker=tracker, state=state,
                             log_after_step=log_after)
         every = int(meta["checkpoint_every"])
 
         def report(row: dict[str, float], with_checkpoint: bool) -> None:
-            result = _tune_result(row, loop, run_id)
+            t0 = time.perf_counter()
+            result = {**_tune_result(row, loop, run_id), **overhead.result()}
             if not with_checkpoint:
                 tune.report(result)
+                overhead.add("report", t0)
                 return
+            overhead.checkpoints += 1
             with tempfile.TemporaryDirectory(prefix="lle-ckpt-") as tmp:
                 algo.save_to_path(tmp)
                 write_checkpoint_files(
@@ -153,11 +206,15 @@ def sweep_trainable(config: dict[str, Any]) -> None:
                 if loop.done and tracker and experiment.tracking.log_checkpoint:
                     tracker.log_artifacts(tmp, "checkpoint")
                 tune.report(result, checkpoint=tune.Checkpoint.from_directory(tmp))
+            overhead.add("checkpoint", t0)
 
         rows = 0
+        t0 = time.perf_counter()
         for row in loop.iterations():
+            overhead.add("train", t0)
             rows += 1
             report(row, loop.done or loop.state.iterations % every == 0)
+            t0 = time.perf_counter()
         if rows == 0:  # restored from the final checkpoint: nothing left to train
             report({"env_steps": loop.state.steps, "updates": loop.state.updates,
                     "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True)
@@ -167,7 +224,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
     except BaseException as err:
         # Not FAILED yet: Tune may retry the trial from its checkpoint. The driver marks
         # the run FAILED once the trial has no retries left (_MlflowStatus).
-        if tracker:
+        if tracker and not isinstance(err, TrackingUnavailable):
             try:
                 tracker.set_tags({"tune.last_error": describe_error(err)})
             except Exception:  # noqa: BLE001 - the original error matters more
