@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import secrets
+import signal
 import socket
 import subprocess
 import sys
@@ -93,11 +94,10 @@ def main() -> None:
 
     root = Path(tempfile.mkdtemp(prefix="lle-orch-"))
     mlflow_proc, uri = start_mlflow(root)
-    cluster = Cluster(initialize_head=True,
-                      head_node_args={"num_cpus": 0, "node_ip_address": "127.0.0.1"})
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
     try:
         for _ in range(2):
-            cluster.add_node(num_cpus=1, node_ip_address="127.0.0.1")
+            cluster.add_node(num_cpus=1)
         cluster.wait_for_nodes()
         sweep = Sweep.model_validate({
             "name": "bench-orchestration",
@@ -131,7 +131,10 @@ def main() -> None:
             train_s = row["overhead/train_s"]
             sps = row["timesteps_total"] / train_s
             ckpt_s = row["overhead/checkpoint_s"] / max(row["overhead/checkpoints"], 1)
-            report_s = row["overhead/report_s"] / max(iterations - row["overhead/checkpoints"], 1)
+            plain = iterations - row["overhead/checkpoints"]  # reports without a checkpoint
+            # With a checkpoint every iteration a plain report is not measured on its own:
+            # bound it by a checkpointed one (which includes its report).
+            report_s = row["overhead/report_s"] / plain if plain else ckpt_s
             sched_s = row["overhead/started_at"] - fit_at
             fixed = {"scheduling": sched_s, "build": row["overhead/build_s"],
                      "mlflow_setup": row["overhead/tracking_setup_s"], "checkpoint": ckpt_s}
@@ -158,7 +161,7 @@ def main() -> None:
     finally:
         ray.shutdown()
         cluster.shutdown()
-        mlflow_proc.terminate()
+        os.killpg(mlflow_proc.pid, signal.SIGTERM)  # the server and its uvicorn worker
         mlflow_proc.wait(timeout=30)
 
 
