@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str | None]] = {
     "report": ("figures and tables of an experiment or sweep, from MLflow",
                "lle_service.report.commands"),
     "attention": ("attention maps of a SAC-LLE checkpoint", "lle_service.report.commands"),
-    "references": ("measure the random-policy reference scores the report normalises by",
+    "references": ("measure the random-policy scores reports normalise by",
                    "lle_service.report.commands"),
 }
 
@@ -101,11 +101,26 @@ def register_envs(p: argparse.ArgumentParser) -> None:
 # ---- dispatch ---------------------------------------------------------------------------
 
 
+class _CommandListFormatter(argparse.HelpFormatter):
+    """argparse sizes the help column without the subcommands' extra indent (CPython 3.11
+    ``HelpFormatter.add_argument``), so a command name longer than ``-h, --help`` pushes its
+    help onto a second line; count the indent, so every command is one line."""
+
+    def add_argument(self, action: argparse.Action) -> None:
+        super().add_argument(action)
+        if action.help is not argparse.SUPPRESS:
+            for sub in getattr(action, "_get_subactions", list)():
+                self._action_max_length = max(
+                    self._action_max_length, len(self._format_action_invocation(sub))
+                    + self._current_indent + self._indent_increment)
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser with every subcommand listed; only ``command``'s arguments are added
     (importing its module), so listing the commands imports none of them."""
     parser = argparse.ArgumentParser(
         prog="lle-service",
+        formatter_class=_CommandListFormatter,
         description="SAC-LLE experiments on RLlib: train, sweep with Ray Tune, submit to a "
                     "Ray cluster, report from MLflow.",
     )

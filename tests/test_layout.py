@@ -6,6 +6,7 @@ actually import."""
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -145,6 +146,9 @@ def test_top_level_help_lists_every_command_with_one_line():
 
     rc, _, output = heavy_modules_after(["--help"])
     assert rc == 0
+    lines = output.splitlines()
     for name, (help_line, _) in COMMANDS.items():
-        assert help_line in output, name
-        assert "\n" not in help_line
+        # The name and its whole help on one line of an 80-column terminal.
+        row = [ln for ln in lines if re.fullmatch(rf"\s+{name}\s{{2,}}\S.*", ln)]
+        assert len(row) == 1 and row[0].split(None, 1)[1] == help_line, (name, output)
+        assert len(row[0]) <= 80, row[0]
