@@ -400,7 +400,13 @@ def ensure_experiment(client: MlflowClient, name: str, description: str | None =
             experiment_id = client.get_experiment_by_name(name).experiment_id
         existing = client.get_experiment(experiment_id)
     if description and not existing.tags.get(DESCRIPTION_TAG):
-        client.set_experiment_tag(existing.experiment_id, DESCRIPTION_TAG, description)
+        try:
+            client.set_experiment_tag(existing.experiment_id, DESCRIPTION_TAG, description)
+        except mlflow.exceptions.MlflowException:
+            # Another run set it between our read and write (SQLite raises on the duplicate
+            # key); either description will do.
+            if not client.get_experiment(existing.experiment_id).tags.get(DESCRIPTION_TAG):
+                raise
     return existing.experiment_id
 
 
