@@ -164,7 +164,7 @@ class Protocol(StrictModel):
     per-field overrides; fields not given take the preset's value."""
 
     preset: Literal["robosuite", "default"] = Field(
-        description="Base preset (DESIGN.md §5): 'robosuite' or 'default'."
+        description="Base preset (docs/design.md §5): 'robosuite' or 'default'."
     )
     batch_size: PositiveInt = Field(
         le=MAX_BATCH, description="SAC minibatch size (at most 2^20 and sac.buffer_size)."
@@ -300,7 +300,7 @@ class SACSettings(StrictModel):
     torch_threads: PositiveInt = Field(
         1, le=MAX_PROCESSES,
         description="torch intra-op threads per process. One is fastest for these "
-        "small nets: the limit is single-threaded Python (DESIGN.md §7). At most 1,024.",
+        "small nets: the limit is single-threaded Python (docs/design.md §7). At most 1,024.",
     )
 
 
