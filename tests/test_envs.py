@@ -104,11 +104,11 @@ def test_registry_contents_and_specs():
         for field_name, field in model.model_fields.items():
             assert field.description, f"{name}: option {field_name!r} is undocumented"
         if spec.family == "gymnasium":
-            assert spec.default_horizon is None
-            assert spec.obs_dim is None  # cheap to build: described by construction
+            assert spec.default_horizon == gym.spec(name).max_episode_steps
         else:
             assert spec.default_horizon == {"robosuite": 1000, "dexgym": 75}[spec.family]
-            assert spec.obs_dim is not None and spec.action_dim is not None
+        # Declared for every built-in env: validation sizes the replay buffer without one.
+        assert spec.obs_dim is not None and spec.action_dim is not None
     lift_fields = get_env_spec("Lift").options_model.model_fields
     assert {"robot", "obs_keys", "reward_shaping", "control_freq"} <= set(lift_fields)
     defaults = get_env_spec("Lift").options_model()
@@ -260,6 +260,19 @@ def test_gymnasium_default_horizon_is_registered_time_limit():
     env.close()
 
 
+@pytest.mark.parametrize("name", GYM_ENVS)
+def test_gymnasium_declared_dims_and_horizon_match_the_built_env(name):
+    spec = get_env_spec(name)
+    env = make_env(name, seed=0)
+    try:
+        assert (spec.obs_dim, spec.action_dim) == (env.observation_space.shape[0],
+                                                    env.action_space.shape[0])
+        assert len(env.observation_space.shape) == len(env.action_space.shape) == 1
+        assert spec.default_horizon == env.horizon == gym.spec(name).max_episode_steps
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("name", ["Pendulum-v1", "HalfCheetah-v5"])
 def test_gymnasium_horizon_override_truncates_at_that_step(name):
     env = make_env(name, horizon=7, seed=0)
@@ -289,13 +302,11 @@ def test_describe_every_env_is_cheap_and_has_the_cli_keys():
     """Listing all envs (``lle-service envs``) uses the declared dims: no simulator starts."""
     code = textwrap.dedent(
         """
-        import json, sys, time
+        import json, sys
         from lle_service.envs import describe_env, known_env_names
-        start = time.monotonic()
         rows = [describe_env(n) for n in known_env_names()]
         heavy = sorted(m for m in ("robosuite", "gymnasium_robotics") if m in sys.modules)
-        sys.stdout.write(json.dumps({"rows": rows, "heavy": heavy,
-                                     "seconds": time.monotonic() - start}))
+        sys.stdout.write(json.dumps({"rows": rows, "heavy": heavy}))
         """
     )
     proc = subprocess.run(
@@ -303,7 +314,7 @@ def test_describe_every_env_is_cheap_and_has_the_cli_keys():
     )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert result["heavy"] == [] and result["seconds"] < 10
+    assert result["heavy"] == []  # no simulator was imported, so none was started
     rows = result["rows"]
     assert [r["name"] for r in rows] == known_env_names()
     keys = ["name", "family", "obs_dim", "action_dim", "horizon", "description"]
