@@ -16,6 +16,12 @@ moves another method's normalised score):
   is comparable at our budgets; where the maximum is unknown the table says so plainly and
   the env is never normalised.
 
+The Gymnasium and Dexterous Gym measurements are exactly reproducible from their seeds; the
+robosuite ones are not quite: two fresh ``Lift`` envs reset with the same seeds diverge within
+30 steps (an env-layer issue, not this module's), so a re-measurement moves by a fraction of
+the per-episode spread (Lift, 10 episodes: 9.45 and 8.76, std 10). The table keeps the
+per-episode returns so the spread is visible.
+
 A run uses an entry only if env name, effective horizon and resolved env options all match
 (:func:`find_reference`); an env without a usable entry (no entry, or no upper reference) is
 aggregated only within itself, on raw scores.
@@ -126,12 +132,15 @@ def upper_reference(env: str, options: Mapping[str, Any], horizon: int) -> Upper
 
 
 def default_horizon(env: str) -> int | None:
-    """The env's episode limit when the protocol sets none (no env is built)."""
+    """The env's episode limit when the protocol sets none (no env is built); None for an
+    env this version does not register (its runs are then never normalised)."""
     import gymnasium as gym
 
-    from lle_service.envs import get_env_spec
+    from lle_service.envs import ENV_REGISTRY
 
-    spec = get_env_spec(env)
+    spec = ENV_REGISTRY.get(env)
+    if spec is None:
+        return None
     horizon = spec.effective_horizon(None)
     if horizon is None and spec.family == "gymnasium":
         horizon = gym.spec(env).max_episode_steps
