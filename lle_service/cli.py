@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str | None]] = {
     "report": ("figures and tables of an experiment or sweep, from MLflow",
                "lle_service.report.commands"),
     "attention": ("attention maps of a SAC-LLE checkpoint", "lle_service.report.commands"),
-    "references": ("measure the random-policy reference scores the report normalises by",
+    "references": ("measure the report's random-policy reference scores",
                    "lle_service.report.commands"),
 }
 

@@ -131,7 +131,7 @@ def heavy_modules_after(argv: list[str]) -> tuple[int, list[str], str]:
 @pytest.mark.parametrize("argv", [
     ["--help"],
     *[[name, "--help"] for name in ("train", "validate", "envs", "sweep", "submit", "status",
-                                    "logs", "report", "attention")],
+                                    "logs", "report", "attention", "references")],
     ["validate", "tune_configs/quickstart.yaml", "tune_configs/paper_dexgym.yaml"],
 ])
 def test_help_and_validate_import_no_heavy_library(argv):

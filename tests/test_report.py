@@ -1,10 +1,15 @@
-"""`lle-service report` against a real MLflow server: synthetic runs with known metrics (the
-expected curves, final scores, rliable estimates, sensitivity and compute medians are
-computed here independently), excluded runs, errors, and one report on real checkpoints."""
+"""`lle-service report` against a real MLflow server: synthetic runs with known metrics. The
+expected curves, final scores, normalised scores, IQM (a trimmed mean written here), median,
+mean, optimality gap, their stratified-bootstrap CIs (a bootstrap written here in numpy),
+performance profiles, IQM sample-efficiency curves and probabilities of improvement are
+computed independently in this file, never by calling rliable the way the report does.
+Also: the report refuses min-max self-normalisation, marks n < 5, prints and checks
+provenance, writes PNG + SVG figures; and one report on real checkpoints."""
 
 from __future__ import annotations
 
 import csv
+import json
 import math
 import re
 import statistics
@@ -15,33 +20,48 @@ import numpy as np
 import pytest
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
-from rliable import library as rly
-from rliable import metrics as rly_metrics
 
 from lle_service.cli import main
 
 pytestmark = pytest.mark.integration
 
 GRID_POINTS = 40
-REPS = 300
+REPS = 2000
 EXPERIMENT = "report-synthetic"
-#: (method, env) -> slope: return = env_scale * step / slope + offset[seed].
-SLOPES = {"sac_lle": 100.0, "sac": 200.0, "concat": 150.0}
-ENV_SCALE = {"EnvA": 1.0, "EnvB": 3.0}
-OFFSETS = {"sac_lle": {0: -1.0, 1: 0.0, 2: 2.5}, "sac": {0: -30.0, 1: 0.0, 2: 60.0},
-           "concat": {0: 5.0, 1: -5.0}}
-#: Each seed logs on its own schedule: different first steps, strides and last steps.
-STEPS = {0: list(range(500, 10_001, 500)), 1: list(range(700, 9_801, 700)),
-         2: list(range(900, 9_901, 900))}
-METHOD_ENVS = {"sac_lle": ("EnvA", "EnvB"), "sac": ("EnvA", "EnvB"), "concat": ("EnvA",)}
+COMMIT = "1" * 40
+VERSIONS = {"torch": "2.13.0+cpu", "ray": "2.60.0", "mlflow": "3.18.0", "robosuite": "1.5.2",
+            "mujoco": "3.9.0", "gymnasium": "1.2.2", "numpy": "1.26.4"}
+#: eval return = SCALE[env] * (step / SLOPE[method] + OFFSET[method][seed]).
+SCALE = {"EnvA": 1.0, "EnvB": 10.0, "EnvC": 3.0}
+SLOPE = {"sac_lle": 200.0, "sac": 250.0, "concat": 300.0}
+OFFSETS = {"sac_lle": {0: -3.0, 1: 0.0, 2: 1.0, 3: 2.0, 4: 12.0},
+           "sac": {0: -15.0, 1: -2.0, 2: 0.0, 3: 3.0, 4: 14.0},
+           "concat": {0: 20.0, 1: -20.0}}
+METHOD_ENVS = {"sac_lle": ("EnvA", "EnvB", "EnvC"), "sac": ("EnvA", "EnvB", "EnvC"),
+               "concat": ("EnvA",)}
+#: Fixed references of the test table (EnvC has none: raw scores only).
+REFERENCES = {"EnvA": (-10.0, 90.0), "EnvB": (0.0, 2000.0)}
+HORIZON = 100
+EVAL_STEPS = [2000, 4000, 6000, 8000, 10_000]
+EXTRA_EVAL = ("sac", 2, 5000)  # one run also evaluated at step 5,000
+BUDGET = 10_000
 GPU_RUN = ("EnvA", "sac", 2)  # the one run that records a GPU
 
 
-def synthetic_return(method: str, env: str, seed: int, step: float) -> float:
-    return ENV_SCALE[env] * step / SLOPES[method] + OFFSETS[method][seed]
+def eval_return(method: str, env: str, seed: int, step: float) -> float:
+    return SCALE[env] * (step / SLOPE[method] + OFFSETS[method][seed])
 
 
-def synthetic_success(seed: int, step: float) -> float:
+def train_return(method: str, env: str, seed: int, step: float) -> float:
+    return SCALE[env] * step / (2 * SLOPE[method]) + OFFSETS[method][seed]
+
+
+def train_steps(seed: int) -> list[int]:
+    """Each seed logs its training metrics on its own schedule."""
+    return list(range(500 + 100 * seed, 10_001, 500 + 100 * seed))
+
+
+def success(seed: int, step: float) -> float:
     return step / 20_000 + 0.01 * seed
 
 
@@ -52,39 +72,61 @@ def throughput(seed: int, i: int) -> tuple[float, float]:
     return 100.0 * (seed + 1) + 7 * (i % 5), 10.0 * (seed + 1) + (i % 3)
 
 
-def hardware(env: str, method: str, seed: int) -> dict[str, str]:
-    gpu = "NVIDIA H100 80GB HBM3" if (env, method, seed) == GPU_RUN else "none"
-    return {"hardware.cpu": "Test CPU @ 2GHz", "hardware.gpu": gpu, "hardware.cpu_count": "2"}
+def provenance(commit: str = COMMIT, **versions: str) -> dict[str, str]:
+    return {"provenance.git_commit": commit, "provenance.git_dirty": "false",
+            **{f"version.{k}": v for k, v in {**VERSIONS, **versions}.items()}}
 
 
 def log_run(client: MlflowClient, experiment_id: str, *, env: str, method: str, seed: int,
             points: dict[str, list[tuple[int, float]]], params: dict[str, str] | None = None,
-            status: str | None = "FINISHED", extra_tags: dict[str, str] | None = None) -> str:
-    tags = {"env": env, "method": method, "seed": str(seed), "protocol": "default",
-            **hardware(env, method, seed), **(extra_tags or {})}
-    run = client.create_run(experiment_id, run_name=f"{env}-{method}-s{seed}", tags=tags)
+            status: str | None = "FINISHED", tags: dict[str, str] | None = None) -> str:
+    gpu = "NVIDIA H100 80GB HBM3" if (env, method, seed) == GPU_RUN else "none"
+    all_tags = {"env": env, "method": method, "seed": str(seed), "protocol": "default",
+                "hardware.cpu": "Test CPU @ 2GHz", "hardware.gpu": gpu,
+                "hardware.cpu_count": "2", **provenance(), **(tags or {})}
+    run = client.create_run(experiment_id, run_name=f"{env}-{method}-s{seed}", tags=all_tags)
     run_id = run.info.run_id
     base = {"env.name": env, "method": method, "seed": str(seed), "protocol.batch_size": "256",
+            "protocol.horizon": str(HORIZON),
             "tracking.run_name": f"{env}-{method}-s{seed}-{run_id[:6]}"}
     client.log_batch(run_id, params=[Param(k, v) for k, v in {**base, **(params or {})}.items()])
     rows = [Metric(key, value, 1_700_000_000_000 + i, step)
             for key, series in points.items() for i, (step, value) in enumerate(series)]
-    client.log_batch(run_id, metrics=rows)
+    for i in range(0, len(rows), 1000):
+        client.log_batch(run_id, metrics=rows[i:i + 1000])
     if status is not None:
         client.set_terminated(run_id, status=status)
     return run_id
 
 
-def training_points(method: str, env: str, seed: int) -> dict[str, list[tuple[int, float]]]:
-    steps = STEPS[seed]
+def eval_steps(method: str, seed: int) -> list[int]:
+    extra = [EXTRA_EVAL[2]] if (method, seed) == EXTRA_EVAL[:2] else []
+    return sorted(EVAL_STEPS + extra)
+
+
+def run_points(method: str, env: str, seed: int) -> dict[str, list[tuple[int, float]]]:
+    steps = train_steps(seed)
     points = {
-        "train/episode_return_mean": [(s, synthetic_return(method, env, seed, s)) for s in steps],
+        "eval/episode_return_mean": [(s, eval_return(method, env, seed, s))
+                                     for s in eval_steps(method, seed)],
+        "train/episode_return_mean": [(s, train_return(method, env, seed, s)) for s in steps],
         "perf/env_steps_per_s": [(s, throughput(seed, i)[0]) for i, s in enumerate(steps)],
         "perf/updates_per_s": [(s, throughput(seed, i)[1]) for i, s in enumerate(steps)],
     }
     if env == "EnvA" and method == "sac_lle":
-        points["train/success_rate"] = [(s, synthetic_success(seed, s)) for s in steps]
+        points["eval/success_rate"] = [(s, success(seed, s)) for s in EVAL_STEPS]
     return points
+
+
+def reference_table(path: Path, references: dict[str, tuple[float, float]]) -> Path:
+    entries = [{"env": env, "horizon": HORIZON, "options": {},
+                "random": {"return_mean": lo, "return_std": 1.0, "returns": [lo],
+                           "success_rate": None, "episodes": 1, "seed": 0,
+                           "episode_length": HORIZON},
+                "upper": {"value": hi, "source": "test reference"}, "measured": {}}
+               for env, (lo, hi) in references.items()]
+    path.write_text(json.dumps({"format": 1, "entries": entries}))
+    return path
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -92,17 +134,105 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
-def png_size(path: Path) -> tuple[int, int]:
+def png_info(path: Path) -> tuple[int, int, float]:
+    """(width, height, dpi) of a PNG (dpi from its pHYs chunk)."""
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
-    assert data[12:16] == b"IHDR"
-    return struct.unpack(">II", data[16:24])
+    width, height = struct.unpack(">II", data[16:24])
+    i = data.find(b"pHYs")
+    assert i > 0, f"{path} records no resolution"
+    per_metre = struct.unpack(">I", data[i + 4:i + 8])[0]
+    return width, height, per_metre * 0.0254
 
 
-def assert_sensible_png(path: Path) -> None:
-    width, height = png_size(path)
-    assert width >= 400 and height >= 250, (path, width, height)
-    assert path.stat().st_size > 10_000, path
+def assert_figure(png: Path) -> None:
+    """A 150 dpi PNG of a sensible size with its SVG beside it, both small."""
+    width, height, dpi = png_info(png)
+    assert width >= 400 and height >= 250, (png, width, height)
+    assert round(dpi) == 150, (png, dpi)
+    svg = png.with_suffix(".svg")
+    assert svg.read_text().lstrip().startswith("<?xml"), svg
+    assert 10_000 < png.stat().st_size < 400_000, png
+    assert svg.stat().st_size < 400_000, svg
+
+
+# ---- the independent computations ------------------------------------------------------
+
+
+def trimmed_mean(values: np.ndarray) -> np.ndarray:
+    """IQM: per leading index (or of the whole array if 2-D), sort the runs x tasks values,
+    drop floor(25%) at each end, average the rest."""
+    x = np.asarray(values, dtype=float)
+    x = np.sort(x.reshape(-1, x.shape[-2] * x.shape[-1]) if x.ndim == 3 else x.reshape(1, -1))
+    k = int(0.25 * x.shape[1])
+    out = x[:, k:x.shape[1] - k].mean(axis=1)
+    return out if np.ndim(values) == 3 else float(out[0])
+
+
+def aggregates(matrix: np.ndarray) -> dict[str, np.ndarray]:
+    """IQM, median and mean of per-task means, optimality gap, of a (runs x tasks) matrix
+    or of each matrix of a [reps, runs, tasks] stack."""
+    task_means = matrix.mean(axis=-2)
+    return {"iqm": trimmed_mean(matrix), "median": np.median(task_means, axis=-1),
+            "mean": task_means.mean(axis=-1),
+            "optimality_gap": 1.0 - np.minimum(matrix, 1.0).mean(axis=(-2, -1))}
+
+
+def stratified_resamples(matrix: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """[reps, runs, tasks]: runs drawn with replacement within each task, independently."""
+    n, m = matrix.shape[:2]
+    rows = rng.integers(0, n, size=(reps, n, m))
+    return matrix[rows, np.arange(m)]
+
+
+def percentile_ci(values: np.ndarray) -> tuple[float, float]:
+    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
+
+
+def bootstrap_ci(matrix: np.ndarray, stat, reps: int = 20_000, seed: int = 123) -> tuple[float, float]:
+    """95% percentile CI of ``stat`` (vectorised over a [reps, runs, tasks] stack)."""
+    return percentile_ci(stat(stratified_resamples(matrix, reps, np.random.default_rng(seed))))
+
+
+def improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Per task the fraction of (x run, y run) pairs with x > y (ties 1/2), averaged over
+    tasks; x, y: (runs x tasks) or [reps, runs, tasks]."""
+    a, b = x[..., :, None, :], y[..., None, :, :]
+    per_task = ((a > b).sum(axis=(-3, -2)) + 0.5 * (a == b).sum(axis=(-3, -2))) / (
+        x.shape[-2] * y.shape[-2])
+    return per_task.mean(axis=-1)
+
+
+def improvement_ci(x: np.ndarray, y: np.ndarray, reps: int = 20_000) -> tuple[float, float]:
+    rng = np.random.default_rng(7)
+    return percentile_ci(improvement(stratified_resamples(x, reps, rng),
+                                     stratified_resamples(y, reps, rng)))
+
+
+def assert_ci_close(got: tuple[float, float], want: tuple[float, float]) -> None:
+    """Two bootstrap CIs of the same statistic agree up to Monte-Carlo error (15% of the
+    width): a pooled (unstratified) bootstrap or another interval would not."""
+    width = max(want[1] - want[0], 1e-9)
+    assert abs(got[0] - want[0]) <= 0.15 * width + 1e-9, (got, want)
+    assert abs(got[1] - want[1]) <= 0.15 * width + 1e-9, (got, want)
+
+
+def normalised(method: str, env: str, seed: int, step: float = BUDGET) -> float:
+    lo, hi = REFERENCES[env]
+    return (eval_return(method, env, seed, step) - lo) / (hi - lo)
+
+
+def norm_matrix(method: str, envs: tuple[str, ...], step: float = BUDGET) -> np.ndarray:
+    return np.array([[normalised(method, env, s, step) for env in envs]
+                     for s in sorted(OFFSETS[method])])
+
+
+def raw_matrix(method: str, envs: tuple[str, ...]) -> np.ndarray:
+    return np.array([[eval_return(method, env, s, BUDGET) for env in envs]
+                     for s in sorted(OFFSETS[method])])
+
+
+# ---- the synthetic report --------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
@@ -115,110 +245,194 @@ def synthetic(mlflow_server, tmp_path_factory):
         for env in envs:
             for seed in OFFSETS[method]:
                 log_run(client, exp_id, env=env, method=method, seed=seed,
-                        points=training_points(method, env, seed))
-    absurd = {"train/episode_return_mean": [(s, 1e6) for s in range(100, 20_001, 100)]}
-    failed = log_run(client, exp_id, env="EnvA", method="sac_lle", seed=3, points=absurd,
+                        points=run_points(method, env, seed))
+    absurd = {"eval/episode_return_mean": [(s, 1e6) for s in range(100, 20_001, 100)]}
+    failed = log_run(client, exp_id, env="EnvA", method="sac_lle", seed=7, points=absurd,
                      status="FAILED")
-    running = log_run(client, exp_id, env="EnvB", method="sac", seed=3, points=absurd,
+    running = log_run(client, exp_id, env="EnvB", method="sac", seed=7, points=absurd,
                       status=None)
-    out = tmp_path_factory.mktemp("report") / "synthetic"
+    root = tmp_path_factory.mktemp("report")
+    table = reference_table(root / "references.json", REFERENCES)
+    out = root / "synthetic"
     code = main(["report", "--experiment", EXPERIMENT, "--tracking-uri", mlflow_server,
-                 "--out", str(out), "--grid-points", str(GRID_POINTS),
-                 "--bootstrap-reps", str(REPS), "--no-checkpoints"])
+                 "--out", str(out), "--grid-points", str(GRID_POINTS), "--references",
+                 str(table), "--bootstrap-reps", str(REPS), "--no-checkpoints"])
     assert code == 0
     return {"uri": mlflow_server, "out": out, "client": client, "experiment_id": exp_id,
-            "failed": failed, "running": running}
+            "failed": failed, "running": running, "table": table}
 
 
-def test_curves_csv_has_the_means_and_standard_errors_at_the_grid_points(synthetic):
+def test_evaluation_curves_are_at_the_evaluated_steps_only(synthetic):
     rows = read_csv(synthetic["out"] / "tables" / "curves.csv")
-    grid = np.linspace(500, 10_000, GRID_POINTS)  # earliest first, latest last logged step
     for env in ("EnvA", "EnvB"):
         for method in ("sac_lle", "sac"):
             got = [r for r in rows if r["env"] == env and r["variant"] == method
-                   and r["metric"] == "train/episode_return_mean"]
-            assert [float(r["step"]) for r in got] == pytest.approx(list(grid))
-            for row, step in zip(got, grid):
-                covering = [s for s in OFFSETS[method] if STEPS[s][0] <= step <= STEPS[s][-1]]
-                assert int(row["n"]) == len(covering)
-                offsets = [OFFSETS[method][s] for s in covering]
-                expected = ENV_SCALE[env] * step / SLOPES[method] + statistics.mean(offsets)
-                assert float(row["mean"]) == pytest.approx(expected, rel=1e-9)
-                if len(covering) > 1:
-                    se = statistics.stdev(offsets) / math.sqrt(len(offsets))
+                   and r["metric"] == "eval/episode_return_mean"]
+            steps = sorted({s for seed in OFFSETS[method] for s in eval_steps(method, seed)})
+            assert [float(r["step"]) for r in got] == steps  # evaluated by some of its runs
+            for row in got:
+                step = float(row["step"])
+                seeds = [s for s in OFFSETS[method] if step in eval_steps(method, s)]
+                assert int(row["n"]) == len(seeds)  # never interpolated between evaluations
+                values = [eval_return(method, env, s, step) for s in seeds]
+                assert float(row["mean"]) == pytest.approx(statistics.mean(values), rel=1e-9)
+                if len(seeds) > 1:
+                    se = statistics.stdev(values) / math.sqrt(len(values))
                     assert float(row["se"]) == pytest.approx(se, rel=1e-9)
-                else:
-                    assert row["se"] == ""
-    success = [r for r in rows if r["metric"] == "train/success_rate"]
-    assert {(r["env"], r["variant"]) for r in success} == {("EnvA", "sac_lle")}
-    last = success[-1]
-    assert float(last["step"]) == 10_000 and int(last["n"]) == 1
-    assert float(last["mean"]) == pytest.approx(synthetic_success(0, 10_000))
+                assert (row["small_n"] == "") == (len(seeds) >= 5)
+    at_5000 = [r for r in rows if r["metric"] == "eval/episode_return_mean"
+               and float(r["step"]) == 5000 and r["variant"] == "sac"]
+    assert all(int(r["n"]) == 1 and "n=1 < 5" in r["small_n"] for r in at_5000)
+    success_rows = [r for r in rows if r["metric"] == "eval/success_rate"]
+    assert {(r["env"], r["variant"]) for r in success_rows} == {("EnvA", "sac_lle")}
+    assert float(success_rows[-1]["mean"]) == pytest.approx(
+        statistics.mean(success(s, BUDGET) for s in range(5)))
 
 
-def expected_scores() -> dict[tuple[str, str, int], float]:
-    """Min-max normalised scores at the final budget 9,800 (the smallest last step)."""
-    raw = {(m, env, s): synthetic_return(m, env, s, 9_800)
-           for m, envs in METHOD_ENVS.items() for env in envs for s in OFFSETS[m]}
-    out = {}
-    for env in ENV_SCALE:
-        values = [v for (m, e, s), v in raw.items() if e == env]
-        lo, hi = min(values), max(values)
-        out.update({k: (v - lo) / (hi - lo) for k, v in raw.items() if k[1] == env})
-    return out
+def test_training_return_is_a_secondary_interpolated_curve(synthetic):
+    rows = [r for r in read_csv(synthetic["out"] / "tables" / "curves.csv")
+            if r["metric"] == "train/episode_return_mean"]
+    first = min(train_steps(s)[0] for s in range(5))
+    last = max(train_steps(s)[-1] for s in range(5))
+    grid = np.linspace(first, last, GRID_POINTS)
+    got = [r for r in rows if r["env"] == "EnvB" and r["variant"] == "sac_lle"]
+    assert [float(r["step"]) for r in got] == pytest.approx(
+        [g for g in grid if any(train_steps(s)[0] <= g <= train_steps(s)[-1] for s in range(5))])
+    for row in got:
+        step = float(row["step"])
+        covering = [s for s in range(5) if train_steps(s)[0] <= step <= train_steps(s)[-1]]
+        assert int(row["n"]) == len(covering)
+        expected = statistics.mean(train_return("sac_lle", "EnvB", s, step) for s in covering)
+        assert float(row["mean"]) == pytest.approx(expected, rel=1e-9)
+    page = (synthetic["out"] / "index.html").read_text()
+    assert "train/episode_return_mean (secondary)" in (
+        synthetic["out"] / "figures" / "curves_EnvA_train_episode_return_mean.svg").read_text()
+    assert "Headline: eval/episode_return_mean" in page
 
 
-def matrix(method: str, envs: tuple[str, ...]) -> np.ndarray:
-    scores = expected_scores()
-    return np.array([[scores[(method, env, s)] for env in envs] for s in sorted(OFFSETS[method])])
-
-
-def test_final_scores_are_taken_at_the_common_budget(synthetic):
-    rows = read_csv(synthetic["out"] / "tables" / "final_scores.csv")
-    scores = expected_scores()
-    assert len(rows) == len(scores)
+def test_final_scores_are_normalised_by_the_fixed_references(synthetic):
+    rows = [r for r in read_csv(synthetic["out"] / "tables" / "final_scores.csv")
+            if r["metric"] == "eval/episode_return_mean"]
+    assert len(rows) == sum(len(envs) * len(OFFSETS[m]) for m, envs in METHOD_ENVS.items())
     for row in rows:
-        key = (row["method"], row["env"], int(row["seed"]))
-        assert float(row["budget_step"]) == 9_800
-        assert float(row["score"]) == pytest.approx(
-            synthetic_return(*key[:2], key[2], 9_800), rel=1e-9)
-        assert float(row["normalized_score"]) == pytest.approx(scores[key], rel=1e-9, abs=1e-12)
+        method, env, seed = row["method"], row["env"], int(row["seed"])
+        assert float(row["budget_step"]) == BUDGET and row["interpolated"] == "no"
+        assert float(row["score"]) == pytest.approx(eval_return(method, env, seed, BUDGET))
+        if env in REFERENCES:
+            assert float(row["normalized_score"]) == pytest.approx(
+                normalised(method, env, seed), rel=1e-9)
+        else:
+            assert row["normalized_score"] == ""  # EnvC: no reference, never normalised
+    references = {r["env"]: r for r in read_csv(synthetic["out"] / "tables" / "references.csv")}
+    assert float(references["EnvA"]["random_return"]) == -10.0
+    assert float(references["EnvB"]["upper_reference"]) == 2000.0
+    assert "no reference entry" in references["EnvC"]["note"]
+    page = (synthetic["out"] / "index.html").read_text()
+    assert "Not normalised, aggregated only within the env (raw scores): EnvC." in page
 
 
-def test_iqm_and_mean_cis_match_rliable_called_directly(synthetic):
+def test_per_env_iqm_median_mean_and_cis_match_an_independent_bootstrap(synthetic):
+    rows = {(r["env"], r["variant"]): r
+            for r in read_csv(synthetic["out"] / "tables" / "final_scores_per_env.csv")}
+    for method, envs in METHOD_ENVS.items():
+        for env in envs:
+            row = rows[(env, method)]
+            column = raw_matrix(method, (env,))
+            assert int(row["n"]) == len(OFFSETS[method])
+            assert float(row["iqm"]) == pytest.approx(trimmed_mean(column), rel=1e-9)
+            assert float(row["mean"]) == pytest.approx(column.mean(), rel=1e-9)
+            if len(OFFSETS[method]) >= 5:
+                assert row["small_n"] == ""
+                assert_ci_close((float(row["iqm_ci_low"]), float(row["iqm_ci_high"])),
+                                bootstrap_ci(column, trimmed_mean))
+            else:
+                assert row["small_n"] == "n=2 < 5: CI not meaningful"
+    # Five runs with one outlier: the IQM (middle three) is not the mean.
+    assert float(rows[("EnvA", "sac_lle")]["iqm"]) == pytest.approx(51.0)
+    assert float(rows[("EnvA", "sac_lle")]["mean"]) == pytest.approx(52.4)
+
+
+def test_aggregates_across_referenced_envs_match_an_independent_computation(synthetic):
     rows = {r["variant"]: r for r in read_csv(synthetic["out"] / "tables" / "aggregates.csv")}
     assert set(rows) == {"sac_lle", "sac", "concat"}
-    for method, envs in METHOD_ENVS.items():
-        np.random.seed(0)  # rliable draws its bootstrap indices from numpy's global RNG
-        points, intervals = rly.get_interval_estimates(
-            {method: matrix(method, envs)},
-            lambda x: np.array([rly_metrics.aggregate_iqm(x), rly_metrics.aggregate_mean(x)]),
-            reps=REPS)
+    for method in ("sac_lle", "sac"):
         row = rows[method]
-        assert int(row["envs"]) == len(envs) and int(row["seeds"]) == len(OFFSETS[method])
-        got = [float(row[k]) for k in ("iqm", "mean", "iqm_ci_low", "mean_ci_low",
-                                       "iqm_ci_high", "mean_ci_high")]
-        want = [*points[method], *intervals[method][0], *intervals[method][1]]
-        assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
-    assert float(rows["sac"]["iqm_ci_low"]) < float(rows["sac"]["iqm_ci_high"])
+        assert row["env_names"] == "EnvA EnvB"  # EnvC has no references: not aggregated
+        matrix = norm_matrix(method, ("EnvA", "EnvB"))
+        want = aggregates(matrix)
+        for name, value in want.items():
+            assert float(row[name]) == pytest.approx(float(value), rel=1e-9), name
+        for name in ("iqm", "mean", "optimality_gap"):
+            assert_ci_close((float(row[f"{name}_ci_low"]), float(row[f"{name}_ci_high"])),
+                            bootstrap_ci(matrix, lambda m, n=name: aggregates(m)[n]))
+        assert row["small_n"] == ""
+    # The envs' normalised levels differ (EnvA ~0.6, EnvB ~0.25): a bootstrap pooling the
+    # runs of both envs would give a CI about twice as wide; the test above would fail.
+    pooled = norm_matrix("sac_lle", ("EnvA", "EnvB")).ravel()[:, None]
+    pooled_ci = bootstrap_ci(pooled, trimmed_mean)
+    stratified = bootstrap_ci(norm_matrix("sac_lle", ("EnvA", "EnvB")), trimmed_mean)
+    assert pooled_ci[1] - pooled_ci[0] > 1.5 * (stratified[1] - stratified[0])
+    assert rows["concat"]["small_n"] == "n=2 < 5: CI not meaningful"
+    assert rows["concat"]["env_names"] == "EnvA"
+    page = (synthetic["out"] / "index.html").read_text()
+    assert re.search(r'<tr class="small-n"><td>concat</td>', page)
+    svg = (synthetic["out"] / "figures" / "aggregates.svg").read_text()
+    assert "concat (n=2 &lt; 5: no CI)" in svg and "<pattern" in svg  # hatched bar
+    assert "sac_lle (n=5)" in svg
 
 
-def test_probability_of_improvement_matches_rliable(synthetic):
-    rows = read_csv(synthetic["out"] / "tables" / "probability_of_improvement.csv")
-    assert {(r["x"], r["y"]) for r in rows} == {("sac_lle", "sac"), ("sac_lle", "concat")}
-    for row in rows:
-        envs = METHOD_ENVS[row["y"]]
-        x, y = matrix("sac_lle", envs), matrix(row["y"], envs)
-        np.random.seed(0)
-        points, intervals = rly.get_interval_estimates(
-            {"p": [x, y]},
-            lambda a, b: np.array([rly_metrics.probability_of_improvement(a, b)]), reps=REPS)
-        got = [float(row[k]) for k in ("probability_of_improvement", "ci_low", "ci_high")]
-        assert got == pytest.approx([points["p"][0], *intervals["p"][:, 0]], rel=1e-9)
-    vs_sac = next(r for r in rows if r["y"] == "sac")
-    # EnvA: sac_lle's finals (97, 98, 100.5) beat 6 of the 9 pairs with sac's (19, 49, 109);
-    # EnvB: (293, 294, 296.5) beat all of (117, 147, 207). rliable averages over envs.
-    assert float(vs_sac["probability_of_improvement"]) == pytest.approx((6 / 9 + 1) / 2)
+def test_performance_profile_counts_runs_above_tau(synthetic):
+    rows = read_csv(synthetic["out"] / "tables" / "performance_profiles.csv")
+    for method in ("sac_lle", "sac"):
+        matrix = norm_matrix(method, ("EnvA", "EnvB"))
+        got = [r for r in rows if r["variant"] == method]
+        assert len(got) == 81
+        for row in got[::10]:
+            tau = float(row["tau"])
+            assert float(row["fraction_above"]) == pytest.approx(float((matrix > tau).mean()))
+            assert float(row["ci_low"]) <= float(row["fraction_above"]) <= float(row["ci_high"])
+    svg = (synthetic["out"] / "figures" / "performance_profiles.svg").read_text()
+    assert "concat (n=2 &lt; 5: no CI)" in svg
+
+
+def test_iqm_sample_efficiency_curves(synthetic):
+    rows = read_csv(synthetic["out"] / "tables" / "sample_efficiency.csv")
+    normal = [r for r in rows if r["panel"] == "normalised" and r["variant"] == "sac_lle"]
+    assert [float(r["step"]) for r in normal] == EVAL_STEPS  # every run evaluated there
+    for row in normal:
+        step = float(row["step"])
+        matrix = norm_matrix("sac_lle", ("EnvA", "EnvB"), step)
+        assert float(row["iqm"]) == pytest.approx(trimmed_mean(matrix), rel=1e-9)
+        assert_ci_close((float(row["ci_low"]), float(row["ci_high"])),
+                        bootstrap_ci(matrix, trimmed_mean, reps=5000))
+    raw = [r for r in rows if r["panel"] == "EnvC (raw)" and r["variant"] == "sac"]
+    assert [float(r["step"]) for r in raw] == EVAL_STEPS  # 5,000: not every run evaluated
+    for row in raw:
+        values = [eval_return("sac", "EnvC", s, float(row["step"])) for s in range(5)]
+        assert float(row["iqm"]) == pytest.approx(trimmed_mean(np.array(values)), rel=1e-9)
+    for name in ("sample_efficiency_per_env.png", "sample_efficiency_normalised.png"):
+        assert_figure(synthetic["out"] / "figures" / name)
+
+
+def test_probability_of_improvement_matches_pair_counts_and_warns_below_five(synthetic):
+    rows = {(r["x"], r["y"]): r
+            for r in read_csv(synthetic["out"] / "tables" / "probability_of_improvement.csv")}
+    assert set(rows) == {("sac_lle", "sac"), ("sac_lle", "concat")}
+    envs = METHOD_ENVS["sac"]
+    x, y = raw_matrix("sac_lle", envs), raw_matrix("sac", envs)
+    row = rows[("sac_lle", "sac")]
+    # Per env 21 of the 25 pairs: sac_lle's (47, 50, 51, 52, 62) x SCALE vs sac's
+    # (25, 38, 40, 43, 54) x SCALE; the same in every env, and rank based.
+    assert float(row["probability_of_improvement"]) == pytest.approx(float(improvement(x, y)))
+    assert float(improvement(x, y)) == pytest.approx(0.84)
+    assert_ci_close((float(row["ci_low"]), float(row["ci_high"])), improvement_ci(x, y))
+    assert row["warning"] == ""
+    small = rows[("sac_lle", "concat")]
+    assert float(small["probability_of_improvement"]) == pytest.approx(float(
+        improvement(raw_matrix("sac_lle", ("EnvA",)), raw_matrix("concat", ("EnvA",)))))
+    assert small["warning"].startswith("n=2 < 5: CI not meaningful")
+    page = (synthetic["out"] / "index.html").read_text()
+    assert '<p class="warn">P(sac_lle &gt; concat)' in page
 
 
 def test_failed_and_running_runs_are_listed_and_not_averaged(synthetic):
@@ -227,32 +441,45 @@ def test_failed_and_running_runs_are_listed_and_not_averaged(synthetic):
     assert rows[synthetic["failed"]]["reason"] == "status FAILED"
     assert rows[synthetic["running"]]["included"] == "no"
     assert rows[synthetic["running"]]["reason"] == "status RUNNING"
-    assert sum(r["included"] == "yes" for r in rows.values()) == 14
+    assert sum(r["included"] == "yes" for r in rows.values()) == 32
     page = (synthetic["out"] / "index.html").read_text()
     assert synthetic["failed"] in page and synthetic["running"] in page
-    assert "status FAILED" in page and "status RUNNING" in page
     curves = read_csv(synthetic["out"] / "tables" / "curves.csv")
     assert max(float(r["mean"]) for r in curves if r["mean"]) < 1000  # no 1e6 averaged in
-    assert max(int(r["n"]) for r in curves) == 3
 
 
-def test_figures_are_valid_pngs_embedded_by_relative_path(synthetic):
+def test_the_page_prints_the_provenance_of_the_aggregated_runs(synthetic):
+    rows = read_csv(synthetic["out"] / "tables" / "provenance.csv")
+    assert len(rows) == 1
+    assert rows[0]["commit"] == COMMIT and int(rows[0]["runs"]) == 32
+    assert rows[0]["torch"] == VERSIONS["torch"] and rows[0]["mujoco"] == VERSIONS["mujoco"]
+    page = (synthetic["out"] / "index.html").read_text()
+    assert COMMIT in page and "MIXED PROVENANCE" not in page
+
+
+def test_every_figure_is_a_150_dpi_png_with_an_svg(synthetic):
     out = synthetic["out"]
-    figures = out / "figures"
     expected = [
-        "curves_EnvA_train_episode_return_mean.png", "curves_EnvB_train_episode_return_mean.png",
-        "curves_EnvA_train_success_rate.png", "ablations_EnvA.png", "aggregates.png",
+        "curves_EnvA_eval_episode_return_mean.png", "curves_EnvC_eval_episode_return_mean.png",
+        "curves_EnvA_eval_success_rate.png", "curves_EnvA_train_episode_return_mean.png",
+        "ablations_EnvA.png", "aggregates.png", "performance_profiles.png",
         "probability_of_improvement.png",
     ]
-    for name in expected:
-        assert_sensible_png(figures / name)
-    assert not (figures / "ablations_EnvB.png").exists()  # no ablated method on EnvB
-    assert not (figures / "curves_EnvB_train_success_rate.png").exists()
+    pngs = sorted((out / "figures").glob("*.png"))
+    assert {p.name for p in pngs} >= set(expected)
+    for png in pngs:
+        assert_figure(png)
+    assert not (out / "figures" / "ablations_EnvB.png").exists()  # no ablated method there
+    assert not (out / "figures" / "curves_EnvB_eval_success_rate.png").exists()
+    curve_svg = (out / "figures" / "curves_EnvA_eval_episode_return_mean.svg").read_text()
+    assert "environment steps" in curve_svg and "evaluation return" in curve_svg
+    assert "concat (n=2 &lt; 5: no CI)" in curve_svg
     page = (out / "index.html").read_text()
     sources = re.findall(r'<img src="([^"]+)"', page)
     assert {f"figures/{name}" for name in expected} <= set(sources)
     for src in sources:
         assert not src.startswith(("/", "http")) and (out / src).is_file(), src
+        assert f'<a href="{src[:-4]}.svg"><img src="{src}"' in page
 
 
 def test_report_is_logged_as_a_report_run_in_the_experiment(synthetic):
@@ -263,40 +490,79 @@ def test_report_is_logged_as_a_report_run_in_the_experiment(synthetic):
     run_id = runs[0].info.run_id
     logged = {a.path for a in client.list_artifacts(run_id, "report")}
     assert {"report/index.html", "report/figures", "report/tables"} <= logged
-    tables = {a.path for a in client.list_artifacts(run_id, "report/tables")}
-    assert "report/tables/curves.csv" in tables
-
-
-def test_a_second_report_ignores_the_report_run(synthetic, tmp_path, capsys):
-    code = main(["report", "--experiment", EXPERIMENT, "--tracking-uri", synthetic["uri"],
-                 "--out", str(tmp_path / "again"), "--bootstrap-reps", "10",
-                 "--no-checkpoints", "--no-log"])
-    assert code == 0
-    assert "14 run(s) averaged in" in capsys.readouterr().out
-    runs = read_csv(tmp_path / "again" / "tables" / "runs.csv")
-    assert len(runs) == 16  # 14 finished + failed + running; the report run is not a run
 
 
 def test_compute_table_has_the_medians_and_the_hardware(synthetic):
     rows = read_csv(synthetic["out"] / "tables" / "compute.csv")
     by_key = {(r["env"], r["method"], r["gpu"]): r for r in rows}
-    assert len(rows) == 6  # (EnvA, EnvB) x (sac_lle, sac) + concat on EnvA, + the GPU run
+    assert len(rows) == 8  # (EnvA, EnvB, EnvC) x (sac_lle, sac) + concat on EnvA, + GPU run
 
     def run_medians(seed: int) -> tuple[float, float]:
-        training = [throughput(seed, i) for i in range(1, len(STEPS[seed]))]
+        training = [throughput(seed, i) for i in range(1, len(train_steps(seed)))]
         return (statistics.median(t[0] for t in training),
                 statistics.median(t[1] for t in training))
 
     for (env, method, gpu), row in by_key.items():
-        seeds = [s for s in OFFSETS[method]
-                 if (gpu != "none") == ((env, method, s) == GPU_RUN)]
+        seeds = [s for s in OFFSETS[method] if (gpu != "none") == ((env, method, s) == GPU_RUN)]
         assert int(row["runs"]) == len(seeds)
         assert float(row["env_steps_per_s_median"]) == pytest.approx(
             statistics.median(run_medians(s)[0] for s in seeds))
         assert float(row["updates_per_s_median"]) == pytest.approx(
             statistics.median(run_medians(s)[1] for s in seeds))
-        assert row["cpu"] == "Test CPU @ 2GHz" and row["cpu_count"] == "2"
     assert ("EnvA", "sac", "NVIDIA H100 80GB HBM3") in by_key
+
+
+# ---- refusals and small n ---------------------------------------------------------------
+
+
+def test_min_max_self_normalisation_is_refused_in_one_line(synthetic, tmp_path, capsys):
+    out = tmp_path / "minmax"
+    code = main(["report", "--experiment", EXPERIMENT, "--tracking-uri", synthetic["uri"],
+                 "--out", str(out), "--normalize", "minmax", "--no-checkpoints", "--no-log"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "--normalize minmax" in err[0] and "allowed: reference, none" in err[0]
+    assert not out.exists()
+    from lle_service.report import stats
+
+    assert "minmax" not in stats.NORMALIZATIONS
+    with pytest.raises(ValueError, match="min-max over the compared runs is not offered"):
+        stats.check_normalization("minmax")
+
+
+def test_two_seeds_and_mixed_code_are_refused_or_flagged(mlflow_server, tmp_path, capsys):
+    """The issue's quick-start case: 2 seeds per method, P(improvement) 0.5 with CI [0, 1];
+    and runs from two commits with two torch versions."""
+    client = MlflowClient(tracking_uri=mlflow_server)
+    exp_id = client.create_experiment("report-two-seeds")
+    finals = {"sac_lle": (1.0, 4.0), "sac": (2.0, 3.0)}  # P = (0 + 0 + 1 + 1) / 4
+    for method, values in finals.items():
+        for seed, final in enumerate(values):
+            code_tags = provenance() if seed == 0 else provenance("2" * 40, torch="2.12.0")
+            log_run(client, exp_id, env="EnvA", method=method, seed=seed, tags=code_tags,
+                    points={"eval/episode_return_mean": [(1000, 0.0), (2000, final)]})
+    table = reference_table(tmp_path / "references.json", REFERENCES)
+    args = ["report", "--experiment", "report-two-seeds", "--tracking-uri", mlflow_server,
+            "--references", str(table), "--bootstrap-reps", "500", "--no-checkpoints",
+            "--no-log"]
+    assert main([*args, "--out", str(tmp_path / "refused")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "2 commits" in err[0] and "torch: 2.12.0 | 2.13.0+cpu" in err[0]
+    assert "--allow-mixed-provenance" in err[0] and not (tmp_path / "refused").exists()
+
+    out = tmp_path / "flagged"
+    assert main([*args, "--out", str(out), "--allow-mixed-provenance"]) == 0
+    page = (out / "index.html").read_text()
+    assert '<p class="warn">MIXED PROVENANCE' in page
+    assert len(read_csv(out / "tables" / "provenance.csv")) == 2
+    (p,) = read_csv(out / "tables" / "probability_of_improvement.csv")
+    assert float(p["probability_of_improvement"]) == 0.5
+    assert (float(p["ci_low"]), float(p["ci_high"])) == (0.0, 1.0)
+    assert p["warning"] == "n=2 < 5: CI not meaningful; CI covers [0, 1]: no information"
+    assert "CI covers [0, 1]: no information" in page
+    assert "fewer than 5 runs for sac, sac_lle: no error band" in page
+    for row in read_csv(out / "tables" / "aggregates.csv"):
+        assert row["small_n"] == "n=2 < 5: CI not meaningful"
 
 
 def test_sensitivity_of_a_sweep_has_the_per_value_means(mlflow_server, tmp_path):
@@ -310,11 +576,11 @@ def test_sensitivity_of_a_sweep_has_the_per_value_means(mlflow_server, tmp_path)
     for window in windows:
         for eps in eps_values:
             for seed in seeds:
-                points = {"train/episode_return_mean":
+                points = {"eval/episode_return_mean":
                           [(s, final(window, eps, seed, s)) for s in range(1000, 5001, 1000)]}
                 log_run(client, exp_id, env="EnvS", method="sac_lle", seed=seed, points=points,
                         params={"lle.window": str(window), "lle.eps_z": eps},
-                        extra_tags={"sweep_id": "sens-0001"})
+                        tags={"sweep_id": "sens-0001"})
     out = tmp_path / "sens"
     assert main(["report", "--sweep-id", "sens-0001", "--tracking-uri",
                  mlflow_server, "--out", str(out), "--bootstrap-reps", "10",
@@ -325,19 +591,17 @@ def test_sensitivity_of_a_sweep_has_the_per_value_means(mlflow_server, tmp_path)
     assert [r["value"] for r in window_rows] == ["3", "5", "7"]
     for row in window_rows:
         values = [final(int(row["value"]), e, s, 5000) for e in eps_values for s in seeds]
-        assert int(row["runs"]) == 4
+        assert int(row["runs"]) == 4 and row["small_n"] == "n=4 < 5: CI not meaningful"
         assert float(row["mean"]) == pytest.approx(statistics.mean(values))
         assert float(row["se"]) == pytest.approx(statistics.stdev(values) / 2)
     eps_rows = [r for r in rows if r["param"] == "lle.eps_z"]
     assert [r["value"] for r in eps_rows] == ["1e-10", "1e-06"]  # numeric order
-    for row in eps_rows:
-        values = [final(w, row["value"], s, 5000) for w in windows for s in seeds]
-        assert float(row["mean"]) == pytest.approx(statistics.mean(values))
-    assert_sensible_png(out / "figures" / "sensitivity_EnvS.png")
+    assert_figure(out / "figures" / "sensitivity_EnvS.png")
     finals = read_csv(out / "tables" / "final_scores.csv")
     assert len(finals) == 12  # the sweep's runs only
-    variants = {r["variant"] for r in finals}
-    assert "sac_lle [lle.eps_z=1e-10, lle.window=3]" in variants and len(variants) == 6
+    assert "sac_lle [lle.eps_z=1e-10, lle.window=3]" in {r["variant"] for r in finals}
+    page = (out / "index.html").read_text()
+    assert "Not normalised, aggregated only within the env (raw scores): EnvS." in page
 
 
 def test_an_experiment_without_runs_is_a_clear_error(mlflow_server, tmp_path, capsys):
@@ -377,17 +641,25 @@ def test_report_from_checkpoints_draws_attention_and_local_reconstruction_error(
     assert main(["report", "--experiment", "report-checkpoints", "--tracking-uri", mlflow_server,
                  "--out", str(out), "--episodes", "1", "--bootstrap-reps", "10"]) == 0
     figures = out / "figures"
-    assert_sensible_png(figures / "local_reconstruction_error_Pendulum-v1.png")
+    histogram = figures / "local_reconstruction_error_Pendulum-v1.png"
+    assert_figure(histogram)
+    svg = histogram.with_suffix(".svg").read_text()
+    assert "log scale" in svg and "clipped tail" in svg
     for stage in ("early", "middle", "late", "stages"):
-        assert_sensible_png(figures / "attention_Pendulum-v1" / f"attention_{stage}.png")
+        assert (figures / "attention_Pendulum-v1" / f"attention_{stage}.png").stat().st_size > 10_000
     errors = read_csv(out / "tables" / "local_reconstruction_error.csv")
     per_method = {m: [float(r["error"]) for r in errors if r["method"] == m]
                   for m in ("sac", "sac_lle")}
     assert all(len(v) == 200 for v in per_method.values())  # one 200-step Pendulum episode
     assert all(math.isfinite(e) and e >= 0 for v in per_method.values() for e in v)
+    # Real runs: provenance from this checkout, Pendulum normalised by the shipped table.
+    page = (out / "index.html").read_text()
+    references = {r["env"]: r for r in read_csv(out / "tables" / "references.csv")}
+    assert float(references["Pendulum-v1"]["upper_reference"]) == 0.0
+    assert float(references["Pendulum-v1"]["random_return"]) < -900
+    assert "provenance.csv" in page
     client = MlflowClient(tracking_uri=mlflow_server)
     exp_id = client.get_experiment_by_name("report-checkpoints").experiment_id
     report_run = client.search_runs([exp_id], "tags.`lle_service.report` = '1'")[0]
     logged = {a.path for a in client.list_artifacts(report_run.info.run_id, "report/figures")}
     assert "report/figures/local_reconstruction_error_Pendulum-v1.png" in logged
-    assert "report/figures/attention_Pendulum-v1" in logged

@@ -1,14 +1,14 @@
-"""``build_report``: read the runs, write the report folder, log it as a report run."""
+"""``build_report``: read the runs, check what they ran, write the report folder, log it as
+a report run."""
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 from mlflow.tracking import MlflowClient
 
 from lle_service.report.checkpoint_section import checkpoint_section
 from lle_service.report.context import (
     PAGE_FILE,
+    Entry,
     ReportContext,
     ReportOptions,
     ReportResult,
@@ -23,8 +23,14 @@ from lle_service.report.data import (
     report_experiment_id,
 )
 from lle_service.report.page import Page
-from lle_service.report.plots import (
-    method_colours,
+from lle_service.report.plots import method_colours
+from lle_service.report.provenance_check import check_provenance
+from lle_service.report.references import (
+    TABLE_FILE,
+    ReferenceEntry,
+    find_reference,
+    load_table,
+    run_configuration,
 )
 from lle_service.report.sections import (
     ablation_section,
@@ -33,21 +39,58 @@ from lle_service.report.sections import (
     curves_section,
     final_scores,
     final_scores_section,
+    improvement_section,
     notes_section,
+    provenance_section,
+    references_section,
     runs_section,
+    sample_efficiency_section,
     sensitivity_section,
 )
 from lle_service.report.selection import place_runs, prepare_out_dir
+from lle_service.report.stats import TRAINING_METRIC, check_normalization
 from lle_service.tracking import redact_uri, resolve_tracking_uri
 
-if TYPE_CHECKING:
-    pass
 
-# ---- the report -----------------------------------------------------------------------
+def resolve_references(
+    entries: list[Entry], table: list[ReferenceEntry], normalization: str
+) -> tuple[dict[str, ReferenceEntry | None], dict[str, str]]:
+    """Per env: the table entry its runs match (None with a note saying why not)."""
+    refs: dict[str, ReferenceEntry | None] = {}
+    notes: dict[str, str] = {}
+    for env in sorted({e.run.env for e in entries}):
+        configurations = {(h, tuple(sorted(o.items())))
+                          for h, o in (run_configuration(e.run.params, env)
+                                       for e in entries if e.run.env == env)}
+        refs[env] = None
+        if normalization == "none":
+            notes[env] = "--normalize none: raw scores"
+        elif len(configurations) > 1:
+            notes[env] = ("its runs differ in horizon or env options: no single reference; "
+                          "raw scores only")
+        else:
+            horizon, options = next(iter(configurations))
+            ref = find_reference(table, env, horizon, dict(options))
+            if ref is None:
+                notes[env] = (f"no reference entry for horizon {horizon} and these env options "
+                              f"(measure one: lle-service references {env} ...); raw scores "
+                              "only")
+            elif not ref.usable:
+                notes[env] = f"no upper reference ({ref.upper.source}); raw scores only"
+            else:
+                refs[env] = ref
+    return refs, notes
 
 
 def build_report(options: ReportOptions) -> ReportResult:
-    """Read the runs, write the report folder, log it as a report run (unless disabled)."""
+    """Read the runs, write the report folder, log it as a report run (unless disabled).
+    Every refusal (a refused normalisation, a mix of code, no runs) comes before any
+    metric history is read or any file is written."""
+    try:
+        check_normalization(options.normalization)
+        table = load_table(options.references or TABLE_FILE)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ReportError(str(err)) from None
     uri = resolve_tracking_uri(options.tracking_uri)
     shown_uri = redact_uri(uri)
     client = MlflowClient(tracking_uri=uri)
@@ -57,20 +100,30 @@ def build_report(options: ReportOptions) -> ReportResult:
         reasons = "; ".join(f"{r.name}: {why}" for r, why in excluded)
         raise ReportError(f"{options.source.describe()} at {shown_uri} has {len(records)} "
                           f"run(s) but none to average ({reasons})")
-    metrics = tuple(m for m in (options.metric, success_metric_for(options.metric),
-                                *THROUGHPUT_METRICS) if m)
+    provenance = check_provenance([e.run for e in entries],
+                                  allow_mixed=options.allow_mixed_provenance)
+    references, notes = resolve_references(entries, table, options.normalization)
+    success = success_metric_for(options.metric)
+    metrics = tuple(dict.fromkeys(m for m in (options.metric, success, TRAINING_METRIC,
+                                              *THROUGHPUT_METRICS) if m))
     for entry in entries:
         load_history(client, entry.run, metrics)
     out = prepare_out_dir(options.out)
     ctx = ReportContext(options, out, Page(out, f"lle-service report: {options.source.describe()}"),
-                   entries, swept, method_colours([e.run.method for e in entries]))
-    ctx.page.text(f"Tracking URI {shown_uri}; metric {options.metric}.", note=True)
+                        entries, swept, method_colours([e.run.method for e in entries]),
+                        references, notes)
+    ctx.page.text(f"Tracking URI {shown_uri}; headline metric {options.metric}; normalisation "
+                  f"{options.normalization}.", note=True)
+    provenance_section(ctx, provenance)
     runs_section(ctx, excluded)
+    references_section(ctx)
     curves = curves_section(ctx)
     ablation_section(ctx, curves)
     scores = final_scores(ctx)
-    final_scores_section(ctx, scores)
+    final_scores_section(ctx, scores, final_scores(ctx, success) if success else [])
     aggregate_section(ctx, scores)
+    sample_efficiency_section(ctx)
+    improvement_section(ctx, scores)
     sensitivity_section(ctx, scores)
     if options.checkpoints:
         checkpoint_section(ctx, client)

@@ -90,18 +90,21 @@ def run_checkpoint_analyses(ctx: ReportContext, client: MlflowClient) -> _Checkp
     with tempfile.TemporaryDirectory(prefix="lle-report-") as tmp:
         for env in ctx.envs:
             errors: dict[str, np.ndarray] = {}
+            runs: dict[str, int] = {}
             for method in EMBEDDINGS:
                 analysed = analyse_method(ctx, client, env, method, Path(tmp), results)
                 if not analysed:
                     continue
                 errors[method] = np.concatenate([r.errors for _, r in analysed])
+                runs[method] = len(analysed)
                 if method == ATTENTION_METHOD:
                     entry, result = analysed[0]
                     results.images.append((attention_figure(ctx, env, entry, result.attention),
                                            f"attention {env}"))
             if errors:
                 path = histogram_figure(errors, ctx.colours, f"{env}: local reconstruction error",
-                                        ctx.figure(f"local_reconstruction_error_{slug(env)}.png"))
+                                        ctx.figure(f"local_reconstruction_error_{slug(env)}.png"),
+                                        runs)
                 results.images.append((path, f"local reconstruction error {env}"))
     return results
 
@@ -117,8 +120,10 @@ def checkpoint_section(ctx: ReportContext, client: MlflowClient) -> None:
                   "its observation-space neighbours' embeddings, divided by the embedding's "
                   "variance; embeddings: "
                   + "; ".join(f"{m}: {d}" for m, d in EMBEDDINGS.items())
-                  + ". Attention maps: the lowest-seed sac_lle run, early/middle/late thirds "
-                  "of its episodes.", note=True)
+                  + ". The histogram pools the analysed runs' states on a log x-axis (errors "
+                  "span decades); its range ends at the 99th percentile and the tail beyond is "
+                  "counted in the marked last bin. Attention maps: the lowest-seed sac_lle run, "
+                  "early/middle/late thirds of its episodes.", note=True)
     for path, alt in results.images:
         ctx.page.image(path, alt)
     for note in results.notes:

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 from lle_service.report.page import slug
-from lle_service.report.stats import DEFAULT_METRIC, NORMALIZATIONS
+from lle_service.report.stats import DEFAULT_METRIC, NORMALIZATIONS, TRAINING_METRIC
 
 
 def _int_at_least(minimum: int) -> Callable[[str], int]:
@@ -35,6 +35,8 @@ def run_report(args: argparse.Namespace) -> int:
     options = ReportOptions(
         source=source, out=out, tracking_uri=args.tracking_uri, metric=args.metric,
         grid_points=args.grid_points, normalization=args.normalize,
+        references=Path(args.references) if args.references else None,
+        allow_mixed_provenance=args.allow_mixed_provenance,
         bootstrap_reps=args.bootstrap_reps, bootstrap_seed=args.bootstrap_seed,
         checkpoints=not args.no_checkpoints, checkpoint_seeds=args.checkpoint_seeds,
         episodes=args.episodes, log=not args.no_log,
@@ -54,10 +56,13 @@ def run_report(args: argparse.Namespace) -> int:
 
 def register_report(p: argparse.ArgumentParser) -> None:
     p.description = ("Read the runs of an MLflow experiment (or of a sweep) and write a report "
-                    "folder: index.html with learning curves, rliable aggregates, ablations, "
-                    "sensitivity, checkpoint analyses and a compute table (PNG figures, CSV "
-                    "tables). Logs it as the artifacts of a new run tagged "
-                    "lle_service.report=1. Only FINISHED runs are averaged; others are listed.")
+                    "folder: index.html with provenance, evaluation curves, rliable aggregates "
+                    "(IQM, median, mean, optimality gap with stratified-bootstrap CIs), "
+                    "performance profiles, IQM sample-efficiency curves, probabilities of "
+                    "improvement, ablations, sensitivity, checkpoint analyses and a compute "
+                    "table (PNG + SVG figures, CSV tables). Logs it as the artifacts of a new "
+                    "run tagged lle_service.report=1. Only FINISHED runs are averaged; others "
+                    "are listed.")
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--experiment", metavar="NAME", help="MLflow experiment name")
     which.add_argument("--sweep-id", metavar="ID",
@@ -69,13 +74,25 @@ def register_report(p: argparse.ArgumentParser) -> None:
                    help="report folder (default: reports/NAME); a previous report there is "
                         "replaced, any other non-empty folder refused")
     p.add_argument("--metric", default=DEFAULT_METRIC, metavar="KEY",
-                   help=f"metric of the learning curves and final scores (default {DEFAULT_METRIC});"
-                        " the matching <prefix>/success_rate is plotted where logged")
+                   help=f"headline metric of the curves, final scores and aggregates (default "
+                        f"{DEFAULT_METRIC}, the deterministic policy's evaluation return); the "
+                        f"matching <prefix>/success_rate is reported where logged and "
+                        f"{TRAINING_METRIC} is drawn as a secondary curve")
     p.add_argument("--grid-points", metavar="N", type=_int_at_least(2), default=100,
                    help="points of the common env-step grid per env (default 100)")
-    p.add_argument("--normalize", choices=NORMALIZATIONS, default="minmax",
-                   help="per-env score normalisation before aggregating across envs "
-                        "(default minmax: (score - min) / (max - min) over the env's runs)")
+    # Not argparse choices: a refused value (minmax) gets its reason in one line.
+    p.add_argument("--normalize", default=NORMALIZATIONS[0], metavar="|".join(NORMALIZATIONS),
+                   help="per-env normalisation before aggregating across envs (default "
+                        "reference: (score - random) / (upper - random) with the fixed "
+                        "references of `lle-service references`; envs without them stay raw "
+                        "and are aggregated only within themselves; none: raw scores). "
+                        "Min-max over the compared runs is refused.")
+    p.add_argument("--references", default=None, metavar="PATH",
+                   help="reference table (default: the one shipped with the code, "
+                        "lle_service/report/reference_scores.json)")
+    p.add_argument("--allow-mixed-provenance", action="store_true",
+                   help="aggregate runs that ran different commits or package versions "
+                        "(refused by default); the page flags the mix")
     p.add_argument("--bootstrap-reps", metavar="N", type=_int_at_least(1), default=2000,
                    help="bootstrap replications of the rliable CIs (default 2000)")
     p.add_argument("--bootstrap-seed", metavar="N", type=int, default=0,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -11,9 +11,10 @@ from lle_service.report.data import (
     RunSource,
 )
 from lle_service.report.page import Page
+from lle_service.report.stats import DEFAULT_METRIC
 
 if TYPE_CHECKING:
-    pass
+    from lle_service.report.references import ReferenceEntry
 
 PAGE_FILE = "index.html"
 #: The paper's ablation panels: (title, methods compared with sac_lle).
@@ -21,7 +22,6 @@ ABLATIONS = (
     ("(a) fusion ablation", ("concat", "mlp_fusion", "scalar_gate")),
     ("(b) regularizer ablation", ("no_regularizer",)),
 )
-from lle_service.report.stats import DEFAULT_METRIC
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,10 @@ class ReportOptions:
     tracking_uri: str | None = None
     metric: str = DEFAULT_METRIC
     grid_points: int = 100
-    normalization: str = "minmax"
+    normalization: str = "reference"
+    #: The reference table (None: the one shipped with the code).
+    references: Path | None = None
+    allow_mixed_provenance: bool = False
     bootstrap_reps: int = 2000
     bootstrap_seed: int = 0
     checkpoints: bool = True
@@ -50,10 +53,14 @@ class Entry:
 
 @dataclass(frozen=True)
 class FinalScore:
+    """An entry's score at its env's final budget; ``normalized`` is None where the env has
+    no usable reference (or normalisation is off)."""
+
     entry: Entry
     budget: float
     raw: float
-    normalized: float
+    normalized: float | None
+    interpolated: bool
 
 
 @dataclass
@@ -73,6 +80,14 @@ class ReportContext:
     entries: list[Entry]
     swept: dict[tuple[str, str], list[str]]
     colours: dict[str, str]
+    #: The reference entry each env's runs matched (None: none; see ``reference_notes``).
+    references: dict[str, "ReferenceEntry | None"] = field(default_factory=dict)
+    reference_notes: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def referenced_envs(self) -> list[str]:
+        """Envs whose scores are normalised (a usable reference, normalisation on)."""
+        return [env for env in self.envs if self.references.get(env) is not None]
 
     @property
     def envs(self) -> list[str]:

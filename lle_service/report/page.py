@@ -1,5 +1,7 @@
 """The report's files: CSV tables and a static HTML page that embeds the figures by relative
-path (open ``index.html`` from the report folder, or from the report run's artifacts)."""
+path (open ``index.html`` from the report folder, or from the report run's artifacts). Each
+figure is a PNG on the page linking to its SVG; warnings (mixed provenance, n < 5) are boxed
+and table rows with too few runs are highlighted."""
 
 from __future__ import annotations
 
@@ -17,6 +19,8 @@ th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: left; }
 th { background: #f2f2f2; }
 img { max-width: 100%; margin: 0.5em 0; border: 1px solid #eee; }
 .note { color: #555; font-size: 0.9em; }
+.warn { background: #fff3cd; border: 2px solid #d39e00; padding: 6px 10px; font-weight: bold; }
+tr.small-n td { background: #fdecea; }
 """
 
 
@@ -58,17 +62,27 @@ class Page:
         cls = ' class="note"' if note else ""
         self.parts.append(f"<p{cls}>{html.escape(text)}</p>")
 
+    def warning(self, text: str) -> None:
+        """A boxed warning (mixed provenance, too few runs, an uninformative CI)."""
+        self.parts.append(f'<p class="warn">{html.escape(text)}</p>')
+
     def image(self, path: Path, alt: str) -> None:
+        """The PNG, linking to the SVG beside it (every figure is saved as both)."""
         rel = path.relative_to(self.root).as_posix()
-        self.parts.append(f'<a href="{html.escape(rel)}"><img src="{html.escape(rel)}" '
+        svg = path.with_suffix(".svg")
+        target = svg.relative_to(self.root).as_posix() if svg.exists() else rel
+        self.parts.append(f'<a href="{html.escape(target)}"><img src="{html.escape(rel)}" '
                           f'alt="{html.escape(alt)}"></a>')
 
     def table(self, header: Sequence[str], rows: Sequence[Sequence[Any]],
-              csv_path: Path | None = None) -> None:
+              csv_path: Path | None = None, marked: Sequence[bool] | None = None) -> None:
+        """A table; rows whose ``marked`` entry is true are highlighted (too few runs)."""
         head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+        flags = list(marked) if marked is not None else [False] * len(rows)
         body = "".join(
-            "<tr>" + "".join(f"<td>{html.escape(format_cell(v))}</td>" for v in row) + "</tr>"
-            for row in rows
+            ('<tr class="small-n">' if flag else "<tr>")
+            + "".join(f"<td>{html.escape(format_cell(v))}</td>" for v in row) + "</tr>"
+            for row, flag in zip(rows, flags)
         )
         self.parts.append(f"<table><tr>{head}</tr>{body}</table>")
         if csv_path is not None:

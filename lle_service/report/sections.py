@@ -1,55 +1,89 @@
-"""The report's sections from MLflow data: runs, learning curves, ablations, final scores,
-rliable aggregates, sensitivity and compute."""
+"""The report's sections from MLflow data: provenance, runs, references, learning curves,
+ablations, final scores, rliable aggregates, performance profiles, IQM sample-efficiency
+curves, probabilities of improvement, sensitivity and compute. Every table row and figure
+element over fewer than ``MIN_RUNS`` runs is marked (issue 15)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from lle_service.report.context import (
+    ABLATIONS,
+    Entry,
+    FinalScore,
+    ReportContext,
+    success_metric_for,
+)
 from lle_service.report.data import (
     HARDWARE_TAGS,
     THROUGHPUT_METRICS,
     RunRecord,
 )
-from lle_service.report.page import write_csv
+from lle_service.report.page import slug, write_csv
 from lle_service.report.plots import (
     Curve,
+    EfficiencyLine,
+    IntervalRow,
+    ProfileLine,
     SensitivityLine,
     curves_figure,
     improvement_figure,
     interval_figure,
+    metric_label,
+    profile_figure,
+    sample_efficiency_figure,
     sensitivity_figure,
 )
+from lle_service.report.provenance_check import VERSION_TAGS, ProvenanceSummary
 from lle_service.report.stats import (
+    AGGREGATES,
+    MIN_RUNS,
     PROPOSED_METHOD,
+    RAW_AGGREGATES,
+    TRAINING_METRIC,
     IntervalEstimate,
     aggregate_estimates,
     common_grid,
     curve_stats,
+    enough_runs,
+    evaluation_curve_stats,
     final_budget,
     group_by,
+    iqm_curve,
+    logged_at,
+    logged_steps,
     mean_and_se,
     median,
-    normalize_scores,
+    performance_profile,
     probability_of_improvement,
     score_matrix,
+    shared_steps,
+    small_n_label,
     sort_param_values,
     training_phase_throughput,
     value_at,
 )
 
-if TYPE_CHECKING:
-    pass
+# ---- provenance and runs ---------------------------------------------------------------
 
-# ---- sections -------------------------------------------------------------------------
-from lle_service.report.context import (
-    ABLATIONS,
-    FinalScore,
-    ReportContext,
-    success_metric_for,
-)
-from lle_service.report.page import slug
+
+def provenance_section(ctx: ReportContext, summary: ProvenanceSummary) -> None:
+    """The commits and versions of the aggregated runs; a mix, dirty code and unknown
+    commits are boxed warnings at the top of the page."""
+    for line in summary.warnings():
+        ctx.page.warning(line)
+    names = [tag.removeprefix("version.") for tag in VERSION_TAGS]
+    header = ["commit", "runs", "dirty_runs", *names, "example_runs"]
+    rows = [[g.commit, len(g.runs), g.dirty_runs, *(v for _, v in g.versions),
+             ", ".join(r.name for r in g.runs[:3]) + (" ..." if len(g.runs) > 3 else "")]
+            for g in summary.groups]
+    ctx.page.heading("Provenance")
+    ctx.page.text("The git commits and installed versions the aggregated runs recorded "
+                  "(run tags provenance.* and version.*); one row per combination.", note=True)
+    ctx.page.table(header, rows, write_csv(ctx.table("provenance.csv"), header, rows))
+    for record in summary.restored:
+        ctx.page.text(f"{record.name} ({record.run_id}) was restored with other code: "
+                      f"{record.tags.get('provenance.restored_with')}", note=True)
 
 
 def _run_row(record: RunRecord) -> list[str]:
@@ -60,9 +94,11 @@ def _run_row(record: RunRecord) -> list[str]:
 def runs_section(ctx: ReportContext, excluded: list[tuple[RunRecord, str]]) -> None:
     """Every run with its status and whether it was averaged in."""
     header = ["run", "run_id", "env", "method", "seed", "status", "variant", "included",
-              "reason"]
-    rows = [[*_run_row(e.run), e.variant, "yes", ""] for e in ctx.entries]
-    rows += [[*_run_row(record), "", "no", reason] for record, reason in excluded]
+              "reason", "git_commit"]
+    rows = [[*_run_row(e.run), e.variant, "yes", "",
+             e.run.tags.get("provenance.git_commit", "unknown")] for e in ctx.entries]
+    rows += [[*_run_row(record), "", "no", reason,
+              record.tags.get("provenance.git_commit", "unknown")] for record, reason in excluded]
     ctx.page.heading("Runs")
     ctx.page.text(f"{len(ctx.entries)} run(s) averaged in, {len(excluded)} left out.")
     if excluded:
@@ -75,51 +111,106 @@ def runs_section(ctx: ReportContext, excluded: list[tuple[RunRecord, str]]) -> N
                    write_csv(ctx.table("runs.csv"), header, rows))
 
 
+def references_section(ctx: ReportContext) -> None:
+    """Which fixed references each env is normalised by, or why it is not."""
+    header = ["env", "horizon", "random_return", "random_episodes", "random_seed",
+              "upper_reference", "upper_source", "measured_at", "measured_commit", "note"]
+    rows = []
+    for env in ctx.envs:
+        ref = ctx.references.get(env)
+        if ref is None:
+            rows.append([env, "", "", "", "", "", "", "", "", ctx.reference_notes[env]])
+            continue
+        rows.append([env, ref.horizon, ref.random.return_mean, ref.random.episodes,
+                     ref.random.seed, ref.upper.value, ref.upper.source,
+                     ref.measured.get("at", ""), ref.measured.get("provenance.git_commit", ""),
+                     "normalised: (score - random) / (upper - random)"])
+    ctx.page.heading("References (normalisation)")
+    ctx.page.text("Scores are normalised per env against fixed references that do not depend "
+                  "on the compared runs: the uniform-random policy's mean return (measured by "
+                  "`lle-service references`, fixed seeds) and the env's maximum return. Min-max "
+                  "over the compared runs is never used. Envs without references are aggregated "
+                  "only within the env, on raw scores.", note=True)
+    raw_only = [env for env in ctx.envs if ctx.references.get(env) is None]
+    if raw_only:
+        ctx.page.warning(f"Not normalised, aggregated only within the env (raw scores): "
+                         f"{', '.join(raw_only)}.")
+    ctx.page.table(header, rows, write_csv(ctx.table("references.csv"), header, rows))
+
+
+# ---- curves ----------------------------------------------------------------------------
+
+
+def is_evaluation(metric: str) -> bool:
+    """Evaluation metrics are drawn at their evaluated steps only (no interpolation)."""
+    return metric.startswith("eval/")
+
+
 def env_curves(ctx: ReportContext, env: str, metric: str) -> list[Curve]:
-    """The env's curves of ``metric``, one per variant, on one grid."""
+    """The env's curves of ``metric``, one per variant, on one set of steps."""
     entries = [e for e in ctx.in_env(env) if metric in e.run.history]
     if not entries:
         return []
-    grid = common_grid([e.run.history[metric] for e in entries], ctx.options.grid_points)
+    series = [e.run.history[metric] for e in entries]
+    if is_evaluation(metric):
+        grid, stats_of = logged_steps(series), evaluation_curve_stats
+    else:
+        grid, stats_of = common_grid(series, ctx.options.grid_points), curve_stats
     return [
         Curve(label, group[0].run.method, len(group),
-              curve_stats([e.run.history[metric] for e in group], grid))
+              stats_of([e.run.history[metric] for e in group], grid))
         for label, group in group_by(entries, lambda e: e.variant).items()
     ]
 
 
 def curve_rows(env: str, metric: str, curves: list[Curve]) -> list[list[object]]:
     return [
-        [env, metric, c.label, c.method, float(step), int(n), float(mean), float(se)]
+        [env, metric, c.label, c.method, float(step), int(n), float(mean), float(se),
+         small_n_label(int(n))]
         for c in curves
         for step, n, mean, se in zip(c.stats.grid, c.stats.n, c.stats.mean, c.stats.se)
+        if n > 0
     ]
 
 
 def curves_section(ctx: ReportContext) -> dict[str, list[Curve]]:
-    """Learning curves (and success rates) per env; returns the metric's curves per env."""
-    metrics = [ctx.options.metric]
-    success = success_metric_for(ctx.options.metric)
+    """Per env: the headline evaluation curve, the success rate where logged, and the
+    training return as a secondary curve; returns the headline metric's curves per env."""
+    metric = ctx.options.metric
+    metrics = [metric]
+    success = success_metric_for(metric)
     if success:
         metrics.append(success)
+    if metric != TRAINING_METRIC:
+        metrics.append(TRAINING_METRIC)
     ctx.page.heading("Learning curves")
-    ctx.page.text(f"Mean across seeds of {' and '.join(metrics)} against env steps; shaded: "
-                  "+-1 standard error; n = seeds per line.", note=True)
+    ctx.page.text(f"Headline: {metric}" + (" (deterministic policy, drawn at the evaluated "
+                  "steps only)" if is_evaluation(metric) else "")
+                  + f"; {TRAINING_METRIC} (stochastic policy, exploration) is secondary. "
+                  f"Lines: mean over runs; shaded: +-1 standard error, drawn only where n >= "
+                  f"{MIN_RUNS}; n = runs per line.", note=True)
     rows: list[list[object]] = []
     by_env: dict[str, list[Curve]] = {}
     for env in ctx.envs:
         ctx.page.heading(env, 3)
-        for metric in metrics:
-            curves = env_curves(ctx, env, metric)
+        for m in metrics:
+            curves = env_curves(ctx, env, m)
             if not curves:
                 continue
-            if metric == ctx.options.metric:
+            if m == metric:
                 by_env[env] = curves
-            rows += curve_rows(env, metric, curves)
-            path = curves_figure([(env, curves)], ctx.colours, metric, f"{env}: {metric}",
-                                 ctx.figure(f"curves_{slug(env)}_{slug(metric)}.png"))
-            ctx.page.image(path, f"{env} {metric}")
-    header = ["env", "metric", "variant", "method", "step", "n", "mean", "se"]
+            small = [c.label for c in curves if not enough_runs(c.runs)]
+            if small and m == metric:
+                ctx.page.warning(f"{env}: fewer than {MIN_RUNS} runs for {', '.join(small)}: "
+                                 "no error band, the mean of so few runs is not an estimate.")
+            rows += curve_rows(env, m, curves)
+            secondary = " (secondary)" if m == TRAINING_METRIC and m != metric else ""
+            path = curves_figure([(env, curves)], ctx.colours, metric_label(m),
+                                 f"{env}: {m}{secondary}",
+                                 ctx.figure(f"curves_{slug(env)}_{slug(m)}.png"),
+                                 markers=is_evaluation(m))
+            ctx.page.image(path, f"{env} {m}")
+    header = ["env", "metric", "variant", "method", "step", "n", "mean", "se", "small_n"]
     ctx.page.csv_link(write_csv(ctx.table("curves.csv"), header, rows))
     return by_env
 
@@ -135,83 +226,265 @@ def ablation_section(ctx: ReportContext, curves_by_env: dict[str, list[Curve]]) 
             if PROPOSED_METHOD in methods and len(methods) > 1:
                 panels.append((title, chosen))
         if panels:
-            figures.append(curves_figure(panels, ctx.colours, ctx.options.metric,
+            figures.append(curves_figure(panels, ctx.colours, metric_label(ctx.options.metric),
                                          f"Ablations on {env}",
-                                         ctx.figure(f"ablations_{slug(env)}.png")))
+                                         ctx.figure(f"ablations_{slug(env)}.png"),
+                                         markers=is_evaluation(ctx.options.metric)))
     if figures:
         ctx.page.heading("Ablations")
         for path in figures:
             ctx.page.image(path, path.stem)
 
 
-def final_scores(ctx: ReportContext) -> list[FinalScore]:
-    """Every entry's score at its env's final budget, raw and normalised."""
-    metric = ctx.options.metric
+# ---- final scores ----------------------------------------------------------------------
+
+
+def final_scores(ctx: ReportContext, metric: str | None = None) -> list[FinalScore]:
+    """Every entry's score at its env's final budget, raw and (referenced envs) normalised."""
+    metric = metric or ctx.options.metric
     out: list[FinalScore] = []
     for env in ctx.envs:
-        entries = ctx.in_env(env)
+        entries = [e for e in ctx.in_env(env) if metric in e.run.history]
+        if not entries:
+            continue
         budget = final_budget([e.run.history[metric] for e in entries])
-        raw = {e.run.run_id: value_at(e.run.history[metric], budget) for e in entries}
-        normalized = normalize_scores(raw, ctx.options.normalization)
-        out += [FinalScore(e, budget, raw[e.run.run_id], normalized[e.run.run_id])
-                for e in entries]
+        ref = ctx.references.get(env) if metric == ctx.options.metric else None
+        for e in entries:
+            raw = value_at(e.run.history[metric], budget)
+            out.append(FinalScore(e, budget, raw, ref.normalize(raw) if ref else None,
+                                  not logged_at(e.run.history[metric], budget)))
     return out
 
 
-def final_scores_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
-    header = ["env", "variant", "method", "seed", "run_id", "budget_step", "score",
-              "normalized_score"]
-    path = write_csv(ctx.table("final_scores.csv"), header, [
-        [s.entry.run.env, s.entry.variant, s.entry.run.method, s.entry.run.seed,
-         s.entry.run.run_id, s.budget, s.raw, s.normalized] for s in scores])
-    rows = []
+def _estimate_cells(estimates: dict[str, IntervalEstimate], names: tuple[str, ...]) -> list[float]:
+    return [v for name in names for v in (estimates[name].point, estimates[name].low,
+                                          estimates[name].high)]
+
+
+def _estimate_header(names: tuple[str, ...]) -> list[str]:
+    return [f"{name}{suffix}" for name in names for suffix in ("", "_ci_low", "_ci_high")]
+
+
+def final_scores_section(ctx: ReportContext, scores: list[FinalScore],
+                         success: list[FinalScore]) -> None:
+    """Per run (CSV) and per env x variant: IQM, median, mean of the raw final scores with
+    stratified-bootstrap CIs within the env, and the normalised mean where referenced."""
+    opts = ctx.options
+    header = ["env", "variant", "method", "seed", "run_id", "metric", "budget_step", "score",
+              "normalized_score", "interpolated"]
+    rows = [[s.entry.run.env, s.entry.variant, s.entry.run.method, s.entry.run.seed,
+             s.entry.run.run_id, metric, s.budget, s.raw,
+             np.nan if s.normalized is None else s.normalized, "yes" if s.interpolated else "no"]
+            for metric, group in ((opts.metric, scores), (success_metric_for(opts.metric), success))
+            for s in group]
+    path = write_csv(ctx.table("final_scores.csv"), header, rows)
+    ctx.page.heading("Final scores per env")
+    ctx.page.text(f"{opts.metric} at each env's final budget (the smallest last logged step of "
+                  "its runs; a run without a point exactly there is interpolated between its "
+                  "two nearest, see final_scores.csv). Per env and variant: IQM, median and mean "
+                  f"over runs with stratified-bootstrap 95% CIs ({opts.bootstrap_reps} reps, "
+                  f"seed {opts.bootstrap_seed}); highlighted rows have n < {MIN_RUNS} runs and "
+                  "their CIs are not meaningful.", note=True)
+    for title, metric, group in (("", opts.metric, scores),
+                                 ("success rate: ", success_metric_for(opts.metric), success)):
+        if not group:
+            continue
+        table_rows, marks = per_env_rows(ctx, group)
+        table_header = ["env", "variant", "n", "budget_step", *_estimate_header(RAW_AGGREGATES),
+                        "normalized_mean", "small_n"]
+        name = "final_scores_per_env.csv" if not title else "final_success_per_env.csv"
+        if title:
+            ctx.page.heading(f"Final {metric} per env", 3)
+        ctx.page.table(table_header, table_rows,
+                       write_csv(ctx.table(name), table_header, table_rows), marks)
+    ctx.page.csv_link(path)
+
+
+def per_env_rows(ctx: ReportContext, scores: list[FinalScore]) -> tuple[list[list[object]],
+                                                                       list[bool]]:
+    opts = ctx.options
+    rows, marks = [], []
     for (env, variant), group in group_by(scores, lambda s: (s.entry.run.env,
-                                                              s.entry.variant)).items():
-        mean, se = mean_and_se([s.raw for s in group])
-        rows.append([env, variant, len(group), group[0].budget, mean, se])
-    ctx.page.heading("Final scores")
-    ctx.page.text(f"{ctx.options.metric} at each env's final budget (the smallest last logged "
-                  "step of its runs), mean and standard error over seeds.", note=True)
-    ctx.page.table(["env", "variant", "seeds", "budget step", "mean", "se"], rows, path)
+                                                             s.entry.variant)).items():
+        values = np.array([[s.raw] for s in group])
+        est = aggregate_estimates(values, RAW_AGGREGATES, reps=opts.bootstrap_reps,
+                                  seed=opts.bootstrap_seed)
+        normalized = [s.normalized for s in group if s.normalized is not None]
+        rows.append([env, variant, len(group), group[0].budget,
+                     *_estimate_cells(est, RAW_AGGREGATES),
+                     float(np.mean(normalized)) if normalized else np.nan,
+                     small_n_label(len(group))])
+        marks.append(not enough_runs(len(group)))
+    return rows, marks
 
 
-def variant_matrix(scores: list[FinalScore], envs: list[str]) -> tuple[np.ndarray, list[int]]:
-    return score_matrix({(s.entry.run.env, s.entry.run.seed): s.normalized for s in scores
-                         if s.entry.run.env in envs}, envs)
+def variant_matrix(scores: list[FinalScore], envs: list[str], *,
+                   normalized: bool) -> tuple[np.ndarray, list[int]]:
+    """(seeds x envs) final scores of one variant (seeds present in every env)."""
+    return score_matrix({(s.entry.run.env, s.entry.run.seed):
+                         (s.normalized if normalized else s.raw)
+                         for s in scores if s.entry.run.env in envs}, envs)
+
+
+# ---- aggregates across envs ------------------------------------------------------------
+
+
+def _by_variant(scores: list[FinalScore]) -> dict[str, list[FinalScore]]:
+    return group_by(sorted(scores, key=lambda s: s.entry.variant), lambda s: s.entry.variant)
 
 
 def aggregate_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
-    """rliable IQM and mean per variant, and P(sac_lle variant > other variant)."""
+    """rliable IQM, median, mean and optimality gap of the normalised final scores across
+    the referenced envs, per variant; and the performance profiles."""
     opts = ctx.options
-    by_variant = group_by(sorted(scores, key=lambda s: s.entry.variant), lambda s: s.entry.variant)
-    envs_of = {v: sorted({s.entry.run.env for s in group}) for v, group in by_variant.items()}
-    rows, figure_rows = [], []
+    referenced = ctx.referenced_envs
+    ctx.page.heading("Aggregate performance across envs (rliable)")
+    if not referenced:
+        ctx.page.warning("No env has fixed references (or --normalize none): nothing is "
+                         "aggregated across envs; see the per-env final scores above.")
+        return
+    normalised = [s for s in scores if s.normalized is not None]
+    by_variant = _by_variant(normalised)
+    rows, marks, figure_rows, matrices = [], [], [], {}
     for variant, group in by_variant.items():
-        matrix, seeds = variant_matrix(group, envs_of[variant])
+        envs = sorted({s.entry.run.env for s in group})
+        matrix, seeds = variant_matrix(group, envs, normalized=True)
         if not seeds:
             continue
-        iqm, mean = aggregate_estimates(matrix, reps=opts.bootstrap_reps, seed=opts.bootstrap_seed)
-        rows.append([variant, group[0].entry.run.method, len(envs_of[variant]), len(seeds),
-                     iqm.point, iqm.low, iqm.high, mean.point, mean.low, mean.high])
-        figure_rows.append((variant, group[0].entry.run.method, iqm, mean))
-    header = ["variant", "method", "envs", "seeds", "iqm", "iqm_ci_low", "iqm_ci_high",
-              "mean", "mean_ci_low", "mean_ci_high"]
-    ctx.page.heading("Aggregate performance (rliable)")
-    ctx.page.text(f"Final scores ({opts.normalization} normalisation per env) as a seeds x envs "
-                  f"matrix per variant; IQM and mean with stratified-bootstrap 95% CIs "
-                  f"({opts.bootstrap_reps} reps, seed {opts.bootstrap_seed}).", note=True)
-    ctx.page.table(header, rows, write_csv(ctx.table("aggregates.csv"), header, rows))
+        est = aggregate_estimates(matrix, AGGREGATES, reps=opts.bootstrap_reps,
+                                  seed=opts.bootstrap_seed)
+        method = group[0].entry.run.method
+        rows.append([variant, method, len(envs), " ".join(envs), len(seeds),
+                     *_estimate_cells(est, AGGREGATES), small_n_label(len(seeds))])
+        marks.append(not enough_runs(len(seeds)))
+        figure_rows.append(IntervalRow(variant, method, len(seeds), est))
+        matrices[variant] = (method, matrix)
+    header = ["variant", "method", "envs", "env_names", "runs_per_env",
+              *_estimate_header(AGGREGATES), "small_n"]
+    ctx.page.text(f"Normalised final scores ((score - random) / (upper - random) per env) of "
+                  f"the envs with references ({', '.join(referenced)}) as a runs x envs matrix "
+                  "per variant (runs: the seeds present in all of its envs); IQM, median, mean "
+                  "and optimality gap (1 - mean(min(score, 1))) with stratified-bootstrap 95% "
+                  f"CIs ({opts.bootstrap_reps} reps, seed {opts.bootstrap_seed}). A variant is "
+                  "aggregated over the envs it ran in (column env_names).", note=True)
+    if any(marks):
+        ctx.page.warning(f"Highlighted variants have fewer than {MIN_RUNS} runs per env: their "
+                         "CIs are not meaningful (drawn hatched).")
+    ctx.page.table(header, rows, write_csv(ctx.table("aggregates.csv"), header, rows), marks)
     if figure_rows:
-        xlabel = "final score" if opts.normalization == "none" else "min-max normalised final score"
-        ctx.page.image(interval_figure(figure_rows, ctx.colours, xlabel,
+        ctx.page.image(interval_figure(figure_rows, AGGREGATES, ctx.colours,
+                                       "normalised final score",
+                                       f"Across {', '.join(referenced)}",
                                        ctx.figure("aggregates.png")), "aggregates")
-    improvement_section(ctx, by_variant, envs_of)
+        profile_section(ctx, matrices)
 
 
-def improvement_section(ctx: ReportContext, by_variant: dict[str, list[FinalScore]],
-                        envs_of: dict[str, list[str]]) -> None:
+def profile_section(ctx: ReportContext, matrices: dict[str, tuple[str, np.ndarray]]) -> None:
+    """Score-distribution performance profiles of the normalised final scores."""
     opts = ctx.options
-    rows, figure_rows = [], []
+    pooled = np.concatenate([m.ravel() for _, m in matrices.values()])
+    taus = np.linspace(min(0.0, float(pooled.min())), max(1.0, float(pooled.max())), 81)
+    lines, rows = [], []
+    for variant, (method, matrix) in matrices.items():
+        profile, low, high = performance_profile(matrix, taus, reps=opts.bootstrap_reps,
+                                                 seed=opts.bootstrap_seed)
+        lines.append(ProfileLine(variant, method, matrix.shape[0], profile, low, high))
+        rows += [[variant, float(t), float(p), float(lo), float(hi), matrix.shape[0],
+                  small_n_label(matrix.shape[0])]
+                 for t, p, lo, hi in zip(taus, profile, low, high)]
+    header = ["variant", "tau", "fraction_above", "ci_low", "ci_high", "runs_per_env", "small_n"]
+    ctx.page.heading("Performance profiles", 3)
+    ctx.page.text("Fraction of runs x envs whose normalised final score exceeds tau (rliable "
+                  f"score distributions), 95% CI bands only where n >= {MIN_RUNS}.", note=True)
+    ctx.page.image(profile_figure(taus, lines, ctx.colours, "Performance profiles",
+                                  ctx.figure("performance_profiles.png")), "performance profiles")
+    ctx.page.csv_link(write_csv(ctx.table("performance_profiles.csv"), header, rows))
+
+
+# ---- IQM sample-efficiency curves -------------------------------------------------------
+
+
+def _efficiency_line(ctx: ReportContext, label: str, method: str, group: list[Entry],
+                     envs: list[str], transform: dict[str, object] | None
+                     ) -> EfficiencyLine | None:
+    """IQM over runs x envs at the steps every run of ``group`` evaluated (None if none)."""
+    metric = ctx.options.metric
+    runs = [e for e in group if metric in e.run.history and e.run.env in envs]
+    if not runs:
+        return None
+    steps = shared_steps([e.run.history[metric] for e in runs])
+    seeds = sorted(set.intersection(*({e.run.seed for e in runs if e.run.env == env}
+                                      for env in envs)))
+    if steps.size == 0 or not seeds:
+        return None
+    of = {(e.run.env, e.run.seed): e.run.history[metric] for e in runs}
+    scores = np.empty((len(seeds), len(envs), steps.size))
+    for i, seed in enumerate(seeds):
+        for j, env in enumerate(envs):
+            values = np.array([value_at(of[(env, seed)], s) for s in steps])
+            ref = transform.get(env) if transform else None
+            scores[i, j] = ref.normalize(values) if ref is not None else values
+    point, low, high = iqm_curve(scores, reps=ctx.options.bootstrap_reps,
+                                 seed=ctx.options.bootstrap_seed)
+    return EfficiencyLine(label, method, len(seeds), steps, point, low, high)
+
+
+def sample_efficiency_section(ctx: ReportContext) -> None:
+    """IQM sample-efficiency curves: per env on raw evaluation returns, and across the
+    referenced envs on normalised ones."""
+    metric = ctx.options.metric
+    if not is_evaluation(metric):
+        return
+    panels: list[tuple[str, list[EfficiencyLine]]] = []
+    for env in ctx.envs:
+        lines = [line for label, group in group_by(ctx.in_env(env), lambda e: e.variant).items()
+                 if (line := _efficiency_line(ctx, label, group[0].run.method, group, [env],
+                                              None)) is not None]
+        if lines:
+            panels.append((f"{env} (raw)", lines))
+    referenced = ctx.referenced_envs
+    normalised: list[EfficiencyLine] = []
+    if referenced:
+        entries = [e for e in ctx.entries if e.run.env in referenced]
+        for label, group in group_by(sorted(entries, key=lambda e: e.variant),
+                                     lambda e: e.variant).items():
+            envs = sorted({e.run.env for e in group})
+            line = _efficiency_line(ctx, label, group[0].run.method, group, envs,
+                                    ctx.references)
+            if line is not None:
+                normalised.append(line)
+    if not panels:
+        return
+    rows = [[title, line.label, float(step), line.n, float(p), float(lo), float(hi),
+             small_n_label(line.n)]
+            for title, lines in [*panels, ("normalised", normalised)] for line in lines
+            for step, p, lo, hi in zip(line.steps, line.point, line.low, line.high)]
+    ctx.page.heading("IQM sample-efficiency curves")
+    ctx.page.text(f"IQM over runs (x envs) of {metric} at the steps every run of a variant "
+                  "evaluated, with stratified-bootstrap 95% CIs (bands only where n >= "
+                  f"{MIN_RUNS}). Per env on raw returns; across the referenced envs on "
+                  "normalised returns.", note=True)
+    ctx.page.image(sample_efficiency_figure(panels, ctx.colours, metric_label(metric),
+                                            ctx.figure("sample_efficiency_per_env.png")),
+                   "IQM sample efficiency per env")
+    if normalised:
+        ctx.page.image(sample_efficiency_figure(
+            [(f"across {', '.join(referenced)} (normalised)", normalised)], ctx.colours,
+            "normalised evaluation return (0: random, 1: env maximum)",
+            ctx.figure("sample_efficiency_normalised.png")), "IQM sample efficiency normalised")
+    header = ["panel", "variant", "step", "runs_per_env", "iqm", "ci_low", "ci_high", "small_n"]
+    ctx.page.csv_link(write_csv(ctx.table("sample_efficiency.csv"), header, rows))
+
+
+# ---- probability of improvement --------------------------------------------------------
+
+
+def improvement_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
+    """P(sac_lle variant > other variant) on raw final scores over their common envs."""
+    opts = ctx.options
+    by_variant = _by_variant(scores)
+    envs_of = {v: sorted({s.entry.run.env for s in group}) for v, group in by_variant.items()}
+    rows, marks, figure_rows, warnings = [], [], [], []
     for x, x_scores in by_variant.items():
         if x_scores[0].entry.run.method != PROPOSED_METHOD:
             continue
@@ -219,23 +492,43 @@ def improvement_section(ctx: ReportContext, by_variant: dict[str, list[FinalScor
             envs = sorted(set(envs_of[x]) & set(envs_of[y]))
             if y_scores[0].entry.run.method == PROPOSED_METHOD or not envs:
                 continue
-            (mx, sx), (my, sy) = variant_matrix(x_scores, envs), variant_matrix(y_scores, envs)
+            (mx, sx), (my, sy) = (variant_matrix(x_scores, envs, normalized=False),
+                                  variant_matrix(y_scores, envs, normalized=False))
             if not sx or not sy:
                 continue
-            est: IntervalEstimate = probability_of_improvement(
-                mx, my, reps=opts.bootstrap_reps, seed=opts.bootstrap_seed)
-            rows.append([x, y, len(envs), len(sx), len(sy), est.point, est.low, est.high])
-            figure_rows.append((f"P({x} > {y})", est))
+            est = probability_of_improvement(mx, my, reps=opts.bootstrap_reps,
+                                             seed=opts.bootstrap_seed)
+            n = min(len(sx), len(sy))
+            uninformative = est.low <= 1e-9 and est.high >= 1 - 1e-9
+            note = small_n_label(n)
+            if uninformative:
+                note = (note + "; " if note else "") + "CI covers [0, 1]: no information"
+            if note:
+                warnings.append(f"P({x} > {y}) = {est.point:.2f} with CI [{est.low:.2f}, "
+                                f"{est.high:.2f}] from {len(sx)} vs {len(sy)} run(s) per env: "
+                                f"{note}.")
+            rows.append([x, y, len(envs), len(sx), len(sy), est.point, est.low, est.high, note])
+            marks.append(bool(note))
+            figure_rows.append((f"P({x} > {y})", est, enough_runs(n) and not uninformative))
     if not rows:
         return
-    header = ["x", "y", "envs", "seeds_x", "seeds_y", "probability_of_improvement",
-              "ci_low", "ci_high"]
-    ctx.page.heading("Probability of improvement", 3)
+    header = ["x", "y", "envs", "runs_x", "runs_y", "probability_of_improvement", "ci_low",
+              "ci_high", "warning"]
+    ctx.page.heading("Probability of improvement")
+    ctx.page.text("P(X > Y): per env, the probability that a run of X has a higher final score "
+                  "than a run of Y (Mann-Whitney, ties 1/2), averaged over the common envs; "
+                  "rank based, so computed on raw scores over every common env. 95% stratified "
+                  "independent-samples bootstrap CIs.", note=True)
+    for line in warnings:
+        ctx.page.warning(line)
     ctx.page.table(header, rows,
-                   write_csv(ctx.table("probability_of_improvement.csv"), header, rows))
+                   write_csv(ctx.table("probability_of_improvement.csv"), header, rows), marks)
     ctx.page.image(improvement_figure(figure_rows, ctx.colours[PROPOSED_METHOD],
                                       ctx.figure("probability_of_improvement.png")),
                    "probability of improvement")
+
+
+# ---- sensitivity, compute, notes -------------------------------------------------------
 
 
 def sensitivity_lines(
@@ -255,6 +548,7 @@ def sensitivity_lines(
 def sensitivity_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
     """Final score (mean, SE over runs) against each swept value."""
     rows: list[list[object]] = []
+    marks: list[bool] = []
     figures = []
     for env in ctx.envs:
         panels: dict[str, list[SensitivityLine]] = {}
@@ -263,23 +557,26 @@ def sensitivity_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
                 continue
             group = [s for s in scores if s.entry.run.env == env and s.entry.run.method == method]
             for param, (values, stats, counts) in sensitivity_lines(group, params).items():
-                rows += [[env, method, param, v, n, m, se]
+                rows += [[env, method, param, v, n, m, se, small_n_label(n)]
                          for v, (m, se), n in zip(values, stats, counts)]
+                marks += [not enough_runs(n) for n in counts]
                 panels.setdefault(param, []).append(SensitivityLine(
-                    method, values, [m for m, _ in stats], [se for _, se in stats]))
+                    method, values, [m for m, _ in stats], [se for _, se in stats], counts))
         if panels:
-            figures.append(sensitivity_figure(panels, ctx.colours, f"final {ctx.options.metric}",
+            figures.append(sensitivity_figure(panels, ctx.colours,
+                                              f"final {metric_label(ctx.options.metric)}",
                                               f"Sensitivity on {env}",
                                               ctx.figure(f"sensitivity_{slug(env)}.png")))
     if not rows:
         return
-    header = ["env", "method", "param", "value", "runs", "mean", "se"]
+    header = ["env", "method", "param", "value", "runs", "mean", "se", "small_n"]
     ctx.page.heading("Hyperparameter sensitivity")
     ctx.page.text("Final score against each swept value (mean and standard error over the "
-                  "runs with that value, pooled over the other swept values).", note=True)
+                  "runs with that value, pooled over the other swept values; error bars only "
+                  f"where n >= {MIN_RUNS}).", note=True)
     for path in figures:
         ctx.page.image(path, path.stem)
-    ctx.page.table(header, rows, write_csv(ctx.table("sensitivity.csv"), header, rows))
+    ctx.page.table(header, rows, write_csv(ctx.table("sensitivity.csv"), header, rows), marks)
 
 
 def compute_section(ctx: ReportContext) -> None:
@@ -317,11 +614,18 @@ def notes_section(ctx: ReportContext) -> None:
     opts = ctx.options
     ctx.page.heading("Definitions")
     for line in (
-        f"Grid: per env, {opts.grid_points} evenly spaced env steps from the earliest first to "
-        "the latest last logged step of its runs; each run is linearly interpolated only "
-        "inside its own logged range (never extrapolated), so n can vary along the grid.",
-        "Standard error: sample standard deviation (ddof = 1) over the runs covering a grid "
-        "point divided by sqrt(n); none for n < 2.",
+        "Evaluation curves: at each evaluated step, the mean over the runs that evaluated "
+        "there (never interpolated). Dense curves (training return): per env, "
+        f"{opts.grid_points} evenly spaced env steps from the earliest first to the latest "
+        "last logged step; each run is linearly interpolated only inside its own logged "
+        "range (never extrapolated), so n can vary along the grid.",
+        "Standard error: sample standard deviation (ddof = 1) over the runs covering a point "
+        f"divided by sqrt(n); bands are drawn only where n >= {MIN_RUNS}.",
+        f"Small n: a cell with fewer than {MIN_RUNS} runs (per env) is highlighted in every "
+        "table, hatched or unbanded in every figure, and its CI is not meaningful.",
+        "Normalisation: (score - random) / (upper - random) with fixed per-env references "
+        "(random-policy return measured by `lle-service references`; the env's maximum "
+        "return); min-max over the compared runs is refused.",
         "Variant: a method plus the values of the params swept for it within an env.",
         "Only FINISHED runs that logged the metric are averaged; of reruns of the same env, "
         "variant and seed the newest counts.",

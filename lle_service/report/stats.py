@@ -1,31 +1,58 @@
-"""The numbers behind ``lle-service report``: learning curves on a common step grid, final
-scores, rliable aggregates, hyperparameter sensitivity and the compute table.
+"""The numbers behind ``lle-service report``: learning curves, final scores, normalisation,
+rliable aggregates with stratified-bootstrap CIs, performance profiles, IQM sample-efficiency
+curves, probabilities of improvement, sensitivity and the compute table.
 
-Plain numpy (and rliable) on plain data: nothing here talks to MLflow or draws. Definitions:
+Plain numpy (and rliable) on plain data: nothing here talks to MLflow or draws. Definitions
+(issue 15; rliable: Agarwal et al., "Deep RL at the Edge of the Statistical Precipice",
+NeurIPS 2021):
 
-* **Grid.** Per environment, one grid shared by every method: ``points`` evenly spaced env
-  steps from the earliest first logged step to the latest last logged step of the metric
-  over the environment's included runs. Each run is linearly interpolated onto the grid
-  points inside its own logged range [first step, last step] and is missing (NaN) outside
-  it: a run is never extrapolated, so ``n`` (the runs averaged) can vary along the grid.
-* **Standard error** at a grid point: the sample standard deviation (ddof = 1) of the runs
-  covering it divided by sqrt(n); undefined (NaN) when n < 2.
-* **Final budget** of an environment: the smallest last logged step among its included runs,
-  so every run (every method) is scored at the same budget, by interpolation at that step.
-* **Aggregates** (rliable): the final scores of a variant form a (seeds x environments)
-  matrix, rows in ascending seed order (the seeds present in every one of the variant's
-  environments), columns in sorted environment order; IQM and mean with stratified-bootstrap
-  95% percentile CIs, and the probability of improvement of each ``sac_lle`` variant over
-  each other variant on their common environments. rliable draws its bootstrap indices from
-  numpy's global RNG (it ignores ``random_state`` for them), so each estimate reseeds it with
-  ``seed`` (and restores the caller's state afterwards): an estimate does not depend on which
-  other variants are in the report.
-* **Normalisation** (``minmax``): per environment, (score - min) / (max - min) over the final
-  scores of every included run, so environments with different return scales can be
-  aggregated; ``none`` aggregates raw scores.
-* **Variant**: a method plus the values of the hyperparameters swept for it in an
-  environment (params that differ between its runs there, other than ``seed`` and
-  ``tracking.*``); a method that is not swept is its own variant.
+* **Headline metric**: ``eval/episode_return_mean``, the mean undiscounted return of the
+  deterministic policy tanh(mean) over the evaluation episodes, and ``eval/success_rate``
+  where the env defines success. The training return (stochastic policy, exploration
+  included) is a secondary curve only.
+* **Evaluation curves** are drawn at the evaluated steps only: at each step that some run
+  evaluated, the mean over the runs that evaluated there (never interpolated between
+  evaluations). **Densely logged curves** (the training return) go on a grid of ``points``
+  evenly spaced env steps from the earliest first to the latest last logged step of the
+  env's runs; each run is linearly interpolated inside its own logged range and missing
+  (NaN) outside it, never extrapolated.
+* **Standard error** at a curve point: sample standard deviation (ddof = 1) over the runs
+  covering it divided by sqrt(n). A band is drawn only where n >= :data:`MIN_RUNS` (5).
+* **Final budget** of an env: the smallest last logged step of the metric among its
+  included runs; every run is scored at that step (interpolated between its two nearest
+  logged points when it logged none exactly there; the final-scores table says which).
+* **Normalisation** (``reference``, the default): per env, ``(score - random) / (upper -
+  random)`` with the env's fixed references (:mod:`lle_service.report.references`: the
+  uniform-random policy's measured return and the env's maximum), never quantities of the
+  compared runs; an env without both references is aggregated only within itself, on raw
+  scores. ``none``: raw scores everywhere (across-env aggregates then mix return scales).
+  Min-max over the compared runs is refused: a normalised score would move when a method is
+  added, and the best and worst run of an env are pinned to 1 and 0.
+* **Aggregates** (rliable): a variant's scores form a (runs x tasks) matrix (rows: the seeds
+  present in every one of its envs, ascending; columns: envs, sorted). IQM (the 25%-trimmed
+  mean over all runs and tasks), median and mean of the per-task mean scores, and the
+  optimality gap ``1 - mean(min(score, 1))`` (normalised scores only), each with a 95%
+  percentile CI from rliable's stratified bootstrap (runs resampled with replacement within
+  each task, independently per task). Within one env the same on a (runs x 1) matrix.
+* **Performance profile**: the fraction of runs x tasks whose normalised score exceeds tau,
+  for tau on a grid, with stratified-bootstrap 95% CI bands (rliable).
+* **IQM sample-efficiency curve**: at each step where every run of the set evaluated, the
+  IQM over runs x tasks of the (normalised) evaluation return, with stratified-bootstrap
+  95% CIs (each step bootstrapped independently).
+* **Probability of improvement** P(X > Y): per task the Mann-Whitney probability that a
+  run of X beats a run of Y (ties count 1/2), averaged over the common tasks, with a
+  stratified independent-samples bootstrap CI (rliable). Rank based, so raw and normalised
+  scores give the same value: it is computed on raw final scores over every common env.
+* **Small n**: a cell (an env x variant, or a variant's runs per task) with fewer than
+  :data:`MIN_RUNS` runs is marked in every table and figure and its CI labelled not
+  meaningful (a bootstrap over 2-4 runs mostly resamples the same values; with n = 2,
+  P(improvement) can only take 0, 1/4, 1/2, 3/4, 1 per task and its CI is typically [0, 1]).
+* rliable draws its bootstrap indices from numpy's global RNG (it ignores ``random_state``
+  for them), so each estimate reseeds it with ``seed`` and restores the caller's state
+  afterwards: an estimate does not depend on which other variants are in the report.
+* **Variant**: a method plus the values of the hyperparameters swept for it in an env
+  (params that differ between its runs there, other than ``seed`` and ``tracking.*``); a
+  method that is not swept is its own variant.
 """
 
 from __future__ import annotations
@@ -42,9 +69,22 @@ import numpy as np
 NOT_SWEPT_PARAMS = frozenset({"seed"})
 NOT_SWEPT_PREFIXES = ("tracking.",)
 PROPOSED_METHOD = "sac_lle"
-#: The metric of the learning curves and final scores unless --metric says otherwise.
-DEFAULT_METRIC = "train/episode_return_mean"
-NORMALIZATIONS = ("minmax", "none")
+#: The headline metric: deterministic-policy evaluation return.
+DEFAULT_METRIC = "eval/episode_return_mean"
+#: The secondary curve (stochastic training policy).
+TRAINING_METRIC = "train/episode_return_mean"
+NORMALIZATIONS = ("reference", "none")
+#: Normalisations that are refused, and why (issue 15).
+REFUSED_NORMALIZATIONS = {
+    "minmax": "min-max over the compared runs is not offered: it pins each env's best and "
+              "worst run to 1 and 0 and moves every score when a method is added",
+}
+#: Fewer runs than this in a cell: marked, CI not meaningful, no band drawn.
+MIN_RUNS = 5
+#: The rliable aggregates of normalised scores; raw scores get all but the optimality gap.
+AGGREGATES = ("iqm", "median", "mean", "optimality_gap")
+RAW_AGGREGATES = ("iqm", "median", "mean")
+CONFIDENCE = 0.95
 
 T = TypeVar("T")
 K = TypeVar("K", bound=Hashable)
@@ -68,7 +108,7 @@ class Series:
 
 @dataclass(frozen=True)
 class CurveStats:
-    """Mean, standard error and run count at each grid point (NaN where undefined)."""
+    """Mean, standard error and run count at each curve point (NaN where undefined)."""
 
     grid: np.ndarray
     mean: np.ndarray
@@ -81,6 +121,16 @@ class IntervalEstimate:
     point: float
     low: float
     high: float
+
+
+def enough_runs(n: int) -> bool:
+    """Whether a CI over ``n`` runs per task means anything (n >= MIN_RUNS)."""
+    return n >= MIN_RUNS
+
+
+def small_n_label(n: int) -> str:
+    """'' for n >= MIN_RUNS, else the mark every table and figure carries."""
+    return "" if enough_runs(n) else f"n={n} < {MIN_RUNS}: CI not meaningful"
 
 
 def series_from_points(points: Sequence[tuple[int, float]]) -> Series:
@@ -107,9 +157,27 @@ def interpolate(series: Series, grid: np.ndarray) -> np.ndarray:
     return np.where(outside, np.nan, values)
 
 
-def curve_stats(series: Sequence[Series], grid: np.ndarray) -> CurveStats:
-    """Mean and standard error across runs at each grid point (see the module docstring)."""
-    matrix = np.stack([interpolate(s, grid) for s in series])
+def at_logged_steps(series: Series, grid: np.ndarray) -> np.ndarray:
+    """The series' values at the grid steps it logged; NaN at every other step."""
+    index = {float(s): float(v) for s, v in zip(series.steps, series.values)}
+    return np.array([index.get(float(step), np.nan) for step in grid])
+
+
+def logged_steps(series: Sequence[Series]) -> np.ndarray:
+    """Every step at which at least one of the series logged, ascending."""
+    return np.unique(np.concatenate([s.steps for s in series]))
+
+
+def shared_steps(series: Sequence[Series]) -> np.ndarray:
+    """The steps at which every one of the series logged, ascending."""
+    common = set(series[0].steps.tolist())
+    for s in series[1:]:
+        common &= set(s.steps.tolist())
+    return np.array(sorted(common), dtype=np.float64)
+
+
+def matrix_stats(matrix: np.ndarray, grid: np.ndarray) -> CurveStats:
+    """Mean and standard error over the rows of a (runs x grid) matrix with NaN gaps."""
     covered = ~np.isnan(matrix)
     n = covered.sum(axis=0)
     filled = np.where(covered, matrix, 0.0)
@@ -117,6 +185,16 @@ def curve_stats(series: Sequence[Series], grid: np.ndarray) -> CurveStats:
     sq_dev = np.where(covered, (matrix - mean) ** 2, 0.0).sum(axis=0)
     var = np.divide(sq_dev, n - 1, out=np.full(grid.shape, np.nan), where=n > 1)
     return CurveStats(grid=grid, mean=mean, se=np.sqrt(var / np.maximum(n, 1)), n=n)
+
+
+def curve_stats(series: Sequence[Series], grid: np.ndarray) -> CurveStats:
+    """Interpolated curve statistics (dense metrics; see the module docstring)."""
+    return matrix_stats(np.stack([interpolate(s, grid) for s in series]), grid)
+
+
+def evaluation_curve_stats(series: Sequence[Series], grid: np.ndarray) -> CurveStats:
+    """Curve statistics at evaluated steps only: each run counts where it evaluated."""
+    return matrix_stats(np.stack([at_logged_steps(s, grid) for s in series]), grid)
 
 
 def final_budget(series: Sequence[Series]) -> float:
@@ -129,6 +207,11 @@ def value_at(series: Series, step: float) -> float:
     return float(np.interp(step, series.steps, series.values))
 
 
+def logged_at(series: Series, step: float) -> bool:
+    """Whether the series has a point exactly at ``step`` (its score is not interpolated)."""
+    return bool(np.any(series.steps == step))
+
+
 def mean_and_se(values: Sequence[float]) -> tuple[float, float]:
     """Sample mean and standard error (ddof = 1; NaN for fewer than two values)."""
     mean = float(np.mean(values))
@@ -136,15 +219,13 @@ def mean_and_se(values: Sequence[float]) -> tuple[float, float]:
     return mean, se
 
 
-def normalize_scores(scores: Mapping[str, float], method: str) -> dict[str, float]:
-    """Scores of one environment (keyed by run) normalised as ``method`` says."""
-    if method == "none":
-        return dict(scores)
-    if method != "minmax":
-        raise ValueError(f"unknown normalization {method!r}; allowed: {', '.join(NORMALIZATIONS)}")
-    lo, hi = min(scores.values()), max(scores.values())
-    span = hi - lo if hi > lo else 1.0
-    return {key: (value - lo) / span for key, value in scores.items()}
+def check_normalization(method: str) -> None:
+    """ValueError naming what is allowed, for a refused or unknown normalisation."""
+    if method in REFUSED_NORMALIZATIONS:
+        raise ValueError(f"--normalize {method}: {REFUSED_NORMALIZATIONS[method]}; allowed: "
+                         f"{', '.join(NORMALIZATIONS)}")
+    if method not in NORMALIZATIONS:
+        raise ValueError(f"--normalize {method!r}: unknown; allowed: {', '.join(NORMALIZATIONS)}")
 
 
 def is_swept_candidate(param: str) -> bool:
@@ -175,26 +256,63 @@ def seeded_global_numpy(seed: int) -> Iterator[None]:
         np.random.set_state(state)
 
 
-def iqm_and_mean(scores: np.ndarray) -> np.ndarray:
-    """rliable's IQM and mean of a (runs x tasks) matrix, as [iqm, mean]."""
+def aggregate_functions() -> dict[str, Callable[[np.ndarray], float]]:
+    """rliable's aggregate of each name in :data:`AGGREGATES` on a (runs x tasks) matrix."""
     from rliable import metrics
 
-    return np.array([metrics.aggregate_iqm(scores), metrics.aggregate_mean(scores)])
+    return {"iqm": metrics.aggregate_iqm, "median": metrics.aggregate_median,
+            "mean": metrics.aggregate_mean, "optimality_gap": metrics.aggregate_optimality_gap}
 
 
 def aggregate_estimates(
-    scores: np.ndarray, *, reps: int, seed: int
-) -> tuple[IntervalEstimate, IntervalEstimate]:
-    """(IQM, mean) of a (runs x tasks) matrix with stratified-bootstrap 95% CIs."""
+    scores: np.ndarray, names: Sequence[str], *, reps: int, seed: int
+) -> dict[str, IntervalEstimate]:
+    """The named aggregates of a (runs x tasks) matrix with stratified-bootstrap 95% CIs."""
     from rliable import library
+
+    functions = aggregate_functions()
+    chosen = [functions[name] for name in names]
+
+    def all_of(x: np.ndarray) -> np.ndarray:
+        return np.array([f(x) for f in chosen])
 
     with seeded_global_numpy(seed):
         points, intervals = library.get_interval_estimates(
-            {"x": scores}, iqm_and_mean, reps=reps, confidence_interval_size=0.95
-        )
+            {"x": scores}, all_of, reps=reps, confidence_interval_size=CONFIDENCE)
     point, (low, high) = points["x"], intervals["x"]
-    return (IntervalEstimate(float(point[0]), float(low[0]), float(high[0])),
-            IntervalEstimate(float(point[1]), float(low[1]), float(high[1])))
+    return {name: IntervalEstimate(float(point[i]), float(low[i]), float(high[i]))
+            for i, name in enumerate(names)}
+
+
+def iqm_curve(
+    scores: np.ndarray, *, reps: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IQM at each step of a (runs x tasks x steps) array with stratified-bootstrap 95% CIs:
+    (point, low, high), each [steps]."""
+    import scipy.stats
+    from rliable import library
+
+    def per_step(x: np.ndarray) -> np.ndarray:
+        # rliable's aggregate_iqm (trim_mean over runs x tasks) of every step in one call.
+        return scipy.stats.trim_mean(x.reshape(-1, x.shape[-1]), proportiontocut=0.25, axis=0)
+
+    with seeded_global_numpy(seed):
+        points, intervals = library.get_interval_estimates(
+            {"x": scores}, per_step, reps=reps, confidence_interval_size=CONFIDENCE)
+    return points["x"], intervals["x"][0], intervals["x"][1]
+
+
+def performance_profile(
+    scores: np.ndarray, taus: np.ndarray, *, reps: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fraction of runs x tasks with score > tau for each tau, with stratified-bootstrap 95%
+    CI bands (rliable's score distribution): (profile, low, high), each [taus]."""
+    from rliable import library
+
+    with seeded_global_numpy(seed):
+        profiles, cis = library.create_performance_profile(
+            {"x": scores}, taus, reps=reps, confidence_interval_size=CONFIDENCE)
+    return profiles["x"], cis["x"][0], cis["x"][1]
 
 
 def improvement_probability(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -213,8 +331,8 @@ def probability_of_improvement(
 
     with seeded_global_numpy(seed):
         points, intervals = library.get_interval_estimates(
-            {"x": [x, y]}, improvement_probability, reps=reps, confidence_interval_size=0.95
-        )
+            {"x": [x, y]}, improvement_probability, reps=reps,
+            confidence_interval_size=CONFIDENCE)
     return IntervalEstimate(float(points["x"][0]), float(intervals["x"][0][0]),
                             float(intervals["x"][1][0]))
 

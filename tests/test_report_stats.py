@@ -1,0 +1,192 @@
+"""The report's statistics, references and figures without MLflow (fast): rliable's
+estimates through ``lle_service.report.stats`` against a trimmed mean and a stratified
+bootstrap written here in numpy; the random-policy reference against a rollout written here
+with gymnasium directly; the shipped reference table; evaluation curves with markers and
+no band below five runs; the log-scale reconstruction-error histogram with its clipped tail."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from lle_service.report import references as refs
+from lle_service.report import stats
+
+
+def trimmed_mean(values: np.ndarray) -> np.ndarray | float:
+    """IQM written here: sort the runs x tasks values (of each matrix of a [reps, runs,
+    tasks] stack), drop floor(25%) at each end, average the rest."""
+    x = np.asarray(values, dtype=float)
+    flat = np.sort(x.reshape(len(x), -1) if x.ndim == 3 else x.reshape(1, -1))
+    k = int(0.25 * flat.shape[1])
+    out = flat[:, k:flat.shape[1] - k].mean(axis=1)
+    return out if x.ndim == 3 else float(out[0])
+
+
+def stratified_ci(matrix: np.ndarray, stat, reps: int = 20_000) -> tuple[float, float]:
+    """95% percentile CI of ``stat`` (vectorised over [reps, runs, tasks]) from a stratified
+    bootstrap written here: runs resampled with replacement within each task."""
+    rng = np.random.default_rng(5)
+    n, m = matrix.shape
+    samples = matrix[rng.integers(0, n, size=(reps, n, m)), np.arange(m)]
+    values = stat(samples)
+    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
+
+
+def close(got: stats.IntervalEstimate, want: tuple[float, float]) -> bool:
+    width = want[1] - want[0]
+    return abs(got.low - want[0]) <= 0.15 * width and abs(got.high - want[1]) <= 0.15 * width
+
+
+def test_aggregates_against_a_trimmed_mean_and_a_numpy_stratified_bootstrap():
+    rng = np.random.default_rng(0)
+    # Two tasks at very different levels: stratification matters for the CIs.
+    matrix = np.column_stack([rng.normal(0.2, 0.05, 8), rng.normal(0.9, 0.2, 8)])
+    est = stats.aggregate_estimates(matrix, stats.AGGREGATES, reps=4000, seed=3)
+    assert est["iqm"].point == pytest.approx(trimmed_mean(matrix))
+    assert est["mean"].point == pytest.approx(matrix.mean())
+    assert est["median"].point == pytest.approx(np.median(matrix.mean(axis=0)))
+    assert est["optimality_gap"].point == pytest.approx(1 - np.minimum(matrix, 1).mean())
+    assert close(est["iqm"], stratified_ci(matrix, trimmed_mean))
+    assert close(est["optimality_gap"],
+                 stratified_ci(matrix, lambda m: 1 - np.minimum(m, 1).mean(axis=(1, 2))))
+    pooled = stratified_ci(matrix.reshape(-1, 1), trimmed_mean)  # an unstratified bootstrap
+    assert not close(est["iqm"], pooled)
+    # The estimate does not depend on the caller's global RNG state (rliable uses it).
+    np.random.seed(999)
+    again = stats.aggregate_estimates(matrix, ("iqm",), reps=4000, seed=3)
+    assert again["iqm"] == est["iqm"]
+
+
+def test_iqm_curve_is_the_trimmed_mean_at_each_step():
+    rng = np.random.default_rng(1)
+    scores = rng.normal(size=(6, 2, 4)) + np.arange(4)
+    point, low, high = stats.iqm_curve(scores, reps=2000, seed=0)
+    for t in range(4):
+        assert point[t] == pytest.approx(trimmed_mean(scores[..., t]))
+        est = stats.IntervalEstimate(point[t], low[t], high[t])
+        assert close(est, stratified_ci(scores[..., t], trimmed_mean))
+
+
+def test_minmax_is_refused_and_small_n_is_labelled():
+    with pytest.raises(ValueError, match="--normalize minmax: min-max over the compared runs"):
+        stats.check_normalization("minmax")
+    with pytest.raises(ValueError, match="allowed: reference, none"):
+        stats.check_normalization("zscore")
+    stats.check_normalization("reference")
+    assert stats.small_n_label(4) == "n=4 < 5: CI not meaningful"
+    assert stats.small_n_label(5) == ""
+
+
+def pendulum_random_returns(episodes: int, seed: int) -> list[float]:
+    """The uniform-random policy on gymnasium's own Pendulum-v1 (not the service's env)."""
+    env = gym.make("Pendulum-v1")
+    out = []
+    for i in range(episodes):
+        rng = np.random.default_rng([seed, i])
+        env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            action = rng.uniform(env.action_space.low, env.action_space.high)
+            _, reward, terminated, truncated, _ = env.step(action.astype(np.float32))
+            total += float(reward)
+            done = terminated or truncated
+        out.append(total)
+    env.close()
+    return out
+
+
+def test_random_policy_reference_is_a_seeded_uniform_rollout():
+    score, horizon = refs.measure_random_policy("Pendulum-v1", None, None, episodes=4, seed=11)
+    expected = pendulum_random_returns(4, 11)
+    assert horizon == 200 and score.episode_length == 200
+    assert score.returns == pytest.approx(expected, rel=1e-5)
+    assert score.return_mean == pytest.approx(np.mean(expected), rel=1e-5)
+    assert score.success_rate is None
+    again, _ = refs.measure_random_policy("Pendulum-v1", None, None, episodes=4, seed=11)
+    assert again == score  # fixed seeds: reproducible
+
+
+def test_the_shipped_table_covers_the_test_and_sweep_envs_and_reproduces():
+    table = refs.load_table()
+    by_key = {(e.env, e.horizon): e for e in table}
+    pendulum = by_key[("Pendulum-v1", 200)]
+    assert pendulum.upper.value == 0.0 and pendulum.usable
+    fresh, _ = refs.measure_random_policy("Pendulum-v1", None, None,
+                                          episodes=pendulum.random.episodes,
+                                          seed=pendulum.random.seed)
+    assert fresh.return_mean == pytest.approx(pendulum.random.return_mean, rel=1e-5)
+    catch = by_key[("BlockCatchUnderarm-v0", 75)]
+    assert catch.upper.value == 75.0 and catch.random.success_rate is not None
+    lift = by_key[("Lift", 500)]  # the robosuite protocol's horizon
+    assert lift.upper.value == 500.0 and lift.random.return_mean < lift.upper.value
+    for entry in table:
+        assert entry.measured["provenance.git_commit"] and entry.measured["version.mujoco"]
+        assert len(entry.random.returns) == entry.random.episodes
+
+
+def test_a_run_matches_a_reference_only_with_its_horizon_and_options(tmp_path):
+    entry = refs.ReferenceEntry(
+        env="Lift", horizon=500, options=refs.resolved_options("Lift", None),
+        random=refs.RandomScore(1.0, 0.1, [1.0], 0.0, 1, 0, 500),
+        upper=refs.upper_reference("Lift", {}, 500))
+    path = refs.save_table([entry], tmp_path / "t.json")
+    (loaded,) = refs.load_table(path)
+    assert loaded == entry
+    params = {"env.name": "Lift", "protocol.horizon": "500", "env.options.robot": "Panda",
+              "env.options.controller": "BASIC",
+              "env.options.obs_keys": json.dumps(["object-state", "robot0_proprio-state"]),
+              "env.options.reward_shaping": "true", "env.options.control_freq": "20",
+              "env.options.hard_reset": "false"}
+    horizon, options = refs.run_configuration(params, "Lift")
+    assert refs.find_reference([loaded], "Lift", horizon, options) == entry
+    assert refs.find_reference([loaded], "Lift", 1000, options) is None
+    sparse = {**options, "env.options.reward_shaping": "false"}
+    assert refs.find_reference([loaded], "Lift", horizon, sparse) is None
+    assert entry.normalize(1.0) == 0.0 and entry.normalize(500.0) == 1.0
+    assert refs.run_configuration({"protocol.horizon": "null"}, "Pendulum-v1")[0] == 200
+    assert refs.upper_reference("HalfCheetah-v5", {}, 1000).value is None
+
+
+def test_evaluation_curves_have_markers_and_no_band_below_five_runs():
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+
+    from lle_service.report.plots import Curve, draw_curves
+
+    grid = np.array([1000.0, 2000.0, 3000.0])
+    series = [stats.Series(grid, grid / 1000 + i) for i in range(5)]
+    five = stats.evaluation_curve_stats(series, grid)
+    two = stats.evaluation_curve_stats(series[:2], grid)
+    fig, ax = plt.subplots()
+    draw_curves(ax, [Curve("sac", "sac", 5, five), Curve("concat", "concat", 2, two)],
+                {"sac": "blue", "concat": "green"}, "return", "t", markers=True)
+    assert [line.get_marker() for line in ax.lines] == ["o", "o"]
+    assert list(ax.lines[0].get_xdata()) == list(grid)
+    bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    assert len(bands) == 1  # only the 5-run line has a band
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["sac (n=5)", "concat (n=2 < 5: no CI)"]
+    assert ax.get_xlabel() == "environment steps"
+    plt.close(fig)
+
+
+def test_reconstruction_error_histogram_is_log_scaled_with_its_tail_marked(tmp_path):
+    from lle_service.report.plots import histogram_bins, histogram_figure
+
+    rng = np.random.default_rng(0)
+    errors = {"sac": rng.lognormal(-3, 1, 300),
+              "sac_lle": np.concatenate([rng.lognormal(-9, 1, 290), np.zeros(4), np.full(6, 1e3)])}
+    pooled = np.concatenate(list(errors.values()))
+    bins, low, top = histogram_bins(pooled)
+    assert top == pytest.approx(np.quantile(pooled, 0.99)) and low == pooled[pooled > 0].min()
+    assert np.allclose(np.diff(np.log(bins)), np.log(bins[1] / bins[0]))  # log-spaced
+    png = histogram_figure(errors, {"sac": "blue", "sac_lle": "red"}, "title",
+                           tmp_path / "h.png")
+    svg = png.with_suffix(".svg").read_text()
+    above = int((errors["sac_lle"] > top).sum())
+    assert f"{above} clipped &gt; {top:.2g}, 4 zero" in svg
+    assert "clipped tail" in svg and "log scale" in svg
