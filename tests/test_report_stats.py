@@ -71,6 +71,19 @@ def test_iqm_curve_is_the_trimmed_mean_at_each_step():
         assert close(est, stratified_ci(scores[..., t], trimmed_mean))
 
 
+def test_probability_of_improvement_is_rliables_mann_whitney():
+    from rliable import metrics
+
+    rng = np.random.default_rng(2)
+    for nx, ny in ((5, 5), (2, 7), (4, 3)):
+        x = rng.integers(0, 4, size=(nx, 3)).astype(float)  # ties included
+        y = rng.integers(0, 4, size=(ny, 3)).astype(float)
+        assert stats.improvement_probability(x, y)[0] == pytest.approx(
+            metrics.probability_of_improvement(x, y))
+    same = rng.normal(size=(4, 2))
+    assert stats.improvement_probability(same, same)[0] == pytest.approx(0.5)
+
+
 def test_minmax_is_refused_and_small_n_is_labelled():
     with pytest.raises(ValueError, match="--normalize minmax: min-max over the compared runs"):
         stats.check_normalization("minmax")

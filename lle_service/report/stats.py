@@ -316,10 +316,14 @@ def performance_profile(
 
 
 def improvement_probability(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """rliable's P(X > Y) averaged over tasks, as a 1-element array."""
-    from rliable import metrics
-
-    return np.array([metrics.probability_of_improvement(x, y)])
+    """rliable's P(X > Y) (``metrics.probability_of_improvement``: per task the Mann-Whitney
+    U of X over Y divided by n_x n_y, averaged over tasks) as a 1-element array, computed
+    by counting pairs in numpy: U = #(x > y) + #(x = y) / 2. The same number, without
+    scipy's per-call overhead inside the bootstrap loop (it dominated the report's time)."""
+    a, b = x[:, None, :], y[None, :, :]
+    per_task = ((a > b).sum(axis=(0, 1)) + 0.5 * (a == b).sum(axis=(0, 1))) / (
+        x.shape[0] * y.shape[0])
+    return np.array([per_task.mean()])
 
 
 def probability_of_improvement(
