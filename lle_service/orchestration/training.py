@@ -17,8 +17,8 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from lle_service.checkpoints import write_checkpoint_metadata
-from lle_service.config import Experiment
+from lle_service.checkpoints import write_checkpoint_files
+from lle_service.config import METHODS, Experiment
 from lle_service.rollout import rollout
 from lle_service.tracking import RunTracker, redact_uri, resolve_tracking_uri
 
@@ -249,8 +249,18 @@ def run_tags(experiment: Experiment, uri: str) -> dict[str, str]:
 
 
 def run_params(experiment: Experiment) -> dict[str, Any]:
-    """The params of a training run: the resolved config (without the tracking URI)."""
-    return experiment.model_dump(mode="json", exclude={"tracking": {"uri"}})
+    """The params of a training run: the resolved config, without what is not a
+    hyperparameter of the run (the tracking URI and run name: the run's own attributes) and
+    without sections its method does not read (``lle`` for methods without the LLE branch,
+    ``sac.auxiliary`` for methods without an auxiliary loss), so MLflow's params and its
+    parallel-coordinates view show what the run actually used."""
+    method = METHODS[experiment.method]
+    exclude: dict[str, Any] = {"tracking": {"uri", "run_name"}}
+    if not method.uses_lle:
+        exclude["lle"] = True
+    if not method.auxiliary:
+        exclude["sac"] = {"auxiliary"}
+    return experiment.model_dump(mode="json", exclude=exclude)
 
 
 def train(
@@ -279,6 +289,8 @@ def train(
             params=run_params(experiment),
             tags=run_tags(experiment, uri),
             resolved_yaml=experiment.resolved_yaml(),
+            retry_budget_s=experiment.tracking.retry_budget_s,
+            max_queued_rows=experiment.tracking.max_queued_rows,
         )
         say(f"MLflow run {tracker.run_id} in experiment "
             f"'{experiment.tracking.experiment}' at {redact_uri(uri)}")
@@ -323,8 +335,8 @@ def _save_checkpoint(algo: Any, experiment: Experiment, tracker: RunTracker | No
     path = (Path(experiment.tracking.checkpoint_dir) / name).resolve()
     path.mkdir(parents=True, exist_ok=True)
     algo.save_to_path(str(path))
-    write_checkpoint_metadata(
-        path, experiment,
+    write_checkpoint_files(
+        path, algo, experiment,
         run_id=tracker.run_id if tracker else None,
         tracking_uri=redact_uri(tracker.uri) if tracker else None,
     )
