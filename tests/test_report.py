@@ -482,10 +482,14 @@ def test_every_figure_is_a_150_dpi_png_with_an_svg(synthetic):
         assert f'<a href="{src[:-4]}.svg"><img src="{src}"' in page
 
 
-def test_report_is_logged_as_a_report_run_in_the_experiment(synthetic):
+def test_report_is_logged_as_a_report_run_in_its_own_experiment(synthetic):
+    """Issue 11 part 3: report runs do not mix with the trials; they go to <name>-reports."""
     client = synthetic["client"]
-    runs = client.search_runs([synthetic["experiment_id"]],
-                              filter_string="tags.`lle_service.report` = '1'")
+    report_filter = "tags.`lle_service.report` = '1'"
+    assert client.search_runs([synthetic["experiment_id"]], filter_string=report_filter) == []
+    reports = client.get_experiment_by_name(f"{EXPERIMENT}-reports")
+    assert reports is not None and EXPERIMENT in reports.tags["mlflow.note.content"]
+    runs = client.search_runs([reports.experiment_id], filter_string=report_filter)
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
     run_id = runs[0].info.run_id
     logged = {a.path for a in client.list_artifacts(run_id, "report")}
@@ -659,7 +663,7 @@ def test_report_from_checkpoints_draws_attention_and_local_reconstruction_error(
     assert float(references["Pendulum-v1"]["random_return"]) < -900
     assert "provenance.csv" in page
     client = MlflowClient(tracking_uri=mlflow_server)
-    exp_id = client.get_experiment_by_name("report-checkpoints").experiment_id
+    exp_id = client.get_experiment_by_name("report-checkpoints-reports").experiment_id
     report_run = client.search_runs([exp_id], "tags.`lle_service.report` = '1'")[0]
     logged = {a.path for a in client.list_artifacts(report_run.info.run_id, "report/figures")}
     assert "report/figures/local_reconstruction_error_Pendulum-v1.png" in logged

@@ -10,7 +10,8 @@ Reads the training runs of an experiment (or of a sweep, by its ``sweep_id`` tag
 that they ran the same code (their provenance tags; a mix is refused unless allowed, then
 flagged), writes a self-contained folder (``index.html`` embedding 150 dpi PNG figures that
 link to their SVGs, CSV tables under ``tables/``) and logs it as the artifacts (``report/``) of
-a new run tagged ``lle_service.report=1`` in the same experiment. The headline metric is the
+a new run tagged ``lle_service.report=1`` in the experiment ``<name>-reports`` (never among
+the trials). The headline metric is the
 deterministic policy's evaluation return; scores are normalised per env by fixed reference
 scores (``references``: the random policy's measured return, the env's maximum), never by
 the compared runs. Sections: provenance, runs, references, learning curves, ablations, final

@@ -20,7 +20,7 @@ from lle_service.report.data import (
     find_runs,
     load_history,
     log_report_run,
-    report_experiment_id,
+    reports_experiment_id,
 )
 from lle_service.report.page import Page
 from lle_service.report.plots import method_colours
@@ -132,5 +132,6 @@ def build_report(options: ReportOptions) -> ReportResult:
     page = ctx.page.write(out / PAGE_FILE)
     run_id = None
     if options.log:
-        run_id = log_report_run(client, report_experiment_id(records), out, options.source)
+        run_id = log_report_run(client, reports_experiment_id(client, records), out,
+                                options.source)
     return ReportResult(out, page, entries, excluded, run_id)

@@ -1,5 +1,6 @@
 """What ``lle-service report`` reads from MLflow: the training runs of an experiment or a
-sweep, their metric histories and their checkpoints, and where the report run goes."""
+sweep, their metric histories and their checkpoints, and where the report run goes (its own
+experiment ``<name>-reports``)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from mlflow.entities import Run, ViewType
 from mlflow.tracking import MlflowClient
 
 from lle_service.report.stats import Series, series_from_points
+from lle_service.tracking import ensure_experiment
 
 #: Tag that marks a report run (never read back as a training run).
 REPORT_TAG = "lle_service.report"
@@ -169,19 +171,30 @@ def download_checkpoint(client: MlflowClient, record: RunRecord, into: Path) -> 
     return folder
 
 
-def report_experiment_id(records: list[RunRecord]) -> str:
-    """The experiment holding most of the runs (a sweep's own experiment)."""
+#: Report runs go to the experiment ``<name>-reports`` of the experiment they describe, so that
+#: the trials' own experiment lists only trials (issue 11 part 3: report runs must not mix
+#: with trials by default).
+REPORTS_SUFFIX = "-reports"
+
+
+def reports_experiment_id(client: MlflowClient, records: list[RunRecord]) -> str:
+    """The id of ``<name>-reports`` (created if missing), ``<name>`` the experiment holding
+    most of the runs (a sweep's own experiment)."""
     counts: dict[str, int] = {}
     for record in records:
         counts[record.experiment_id] = counts.get(record.experiment_id, 0) + 1
-    return max(counts, key=lambda key: counts[key])
+    source = client.get_experiment(max(counts, key=lambda key: counts[key]))
+    return ensure_experiment(
+        client, source.name + REPORTS_SUFFIX,
+        f"lle-service report runs of the experiment '{source.name}' (one run per report).")
 
 
 def log_report_run(
     client: MlflowClient, experiment_id: str, out_dir: Path, source: RunSource
 ) -> str:
-    """A new FINISHED run in ``experiment_id``, tagged ``lle_service.report=1``, with the
-    report folder as its artifacts under ``report/``; returns its id."""
+    """A new FINISHED run in ``experiment_id`` (:func:`reports_experiment_id`), tagged
+    ``lle_service.report=1``, with the report folder as its artifacts under ``report/``;
+    returns its id."""
     name = f"report-{time.strftime('%Y%m%d-%H%M%S')}"
     tags = {REPORT_TAG: "1", "mlflow.runName": name,
             "lle_service.report.source": source.describe()}
