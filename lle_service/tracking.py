@@ -4,14 +4,26 @@ One MLflow run per training run: every resolved config value as a param (flatten
 keys sanitised to MLflow's allowed characters), metrics against env steps, the resolved
 YAML and the final checkpoint as artifacts, tags for filtering (env, method, seed,
 protocol, hardware) and the run's provenance (git commit, dirty flag, installed versions:
-:mod:`lle_service.provenance`). Tracking URIs are logged with any credentials removed; tokens live
-in MLflow's own environment variables (MLFLOW_TRACKING_TOKEN) and are never read here.
+:mod:`lle_service.provenance`).
 
 Metric rows never make training wait for the tracking server: they go into a bounded local
 queue (``MetricQueue``) that a background thread sends in order, retrying while the server
 is unreachable. Past ``tracking.retry_budget_s`` (or a full queue) the run fails with one
 line naming the env steps that were not logged (issue 14: an MLflow outage mid-trial loses
 nothing, and never leaves a silent gap).
+
+Secrets (issue 12, part 2; docs/security.md). A tracking URI may carry credentials
+(``https://user:password@host``, ``postgresql://user:password@db/mlflow``, ``?token=``).
+``secure_tracking_uri`` moves them out of the URI into this process's environment, where
+MLflow's client reads them (``MLFLOW_TRACKING_USERNAME`` / ``MLFLOW_TRACKING_PASSWORD`` for
+http(s); the whole URI in ``MLFLOW_TRACKING_URI`` for a database store) and where the
+processes of an in-process Ray inherit them; everything the service passes around, prints
+or writes holds only the *public* URI (``redact_uri``), which ``resolve_tracking_uri``
+turns back into the connectable one in any process whose environment holds it.
+
+Liveness. Every run carries a heartbeat tag, updated each training iteration, and the
+identity of the process that writes it; ``mark_stale_runs`` ends RUNNING runs whose process
+is gone (same machine) or whose heartbeat is stale (elsewhere) as FAILED, with the reason.
 """
 
 from __future__ import annotations
@@ -28,7 +40,7 @@ import time
 from collections import deque
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit, urlunsplit
+from urllib.parse import unquote
 
 import mlflow
 from mlflow.entities import Metric, Param, RunTag
@@ -36,6 +48,9 @@ from mlflow.tracking import MlflowClient
 
 from lle_service import __version__
 from lle_service.provenance import TAG_RESTORED_WITH, provenance_tags, restored_with
+from lle_service.redaction import REDACTED, has_credentials, redact_rest, redact_uri, split_uri
+
+__all__ = ["REDACTED", "has_credentials", "redact_uri"]  # re-exported: the URI rules
 
 # MLflow logs the creation and migration of a SQLite store at INFO ("Creating initial
 # MLflow database tables...", alembic's "Context impl SQLiteImpl"): noise on every first run.
@@ -50,20 +65,109 @@ _MAX_PARAM_VALUE = 6000  # MLflow 3's limit on a param value's length
 
 def resolve_tracking_uri(cli_uri: str | None = None, config_uri: str | None = None) -> str:
     """--tracking-uri, then the config's tracking.uri, then MLFLOW_TRACKING_URI, then a
-    SQLite file in the working directory (MLflow 3 refuses a plain ./mlruns store)."""
+    SQLite file in the working directory (MLflow 3 refuses a plain ./mlruns store). A
+    public (redacted) URI whose credentialled form this process's environment holds is
+    returned in that form (``client_uri``): what an MLflow client connects with."""
     uri = cli_uri or config_uri or os.environ.get("MLFLOW_TRACKING_URI")
-    return uri or f"sqlite:///{Path.cwd() / DEFAULT_DB}"
+    return client_uri(uri or f"sqlite:///{Path.cwd() / DEFAULT_DB}")
 
 
-def redact_uri(uri: str) -> str:
-    """The URI without user:password (safe to print or log)."""
-    parts = urlsplit(uri)
-    if parts.password is None and parts.username is None:
+# ---- credentials in tracking URIs (issue 12, part 2) -----------------------------------
+
+class TrackingError(RuntimeError):
+    """A tracking URI or server problem the user fixes (one line, no secret in it)."""
+
+
+def _is_http(uri: str) -> bool:
+    return uri.lower().startswith(("http://", "https://"))
+
+
+def secure_tracking_uri(uri: str) -> str:
+    """Move the credentials of ``uri`` into this process's environment and return the
+    public URI (safe to print, write and pass to other processes; see the module doc).
+
+    http(s): ``user:password@`` -> ``MLFLOW_TRACKING_USERNAME`` / ``MLFLOW_TRACKING_PASSWORD``
+    (percent-decoded); the public URI is the same URI without them, and connects. Any other
+    scheme (a database store): the URI itself goes to ``MLFLOW_TRACKING_URI`` and the public
+    URI is its redaction, which ``resolve_tracking_uri`` maps back in any process that
+    inherited the variable (the workers of an in-process Ray do). Raises ``TrackingError``
+    for what MLflow cannot use: a secret in an http(s) query (MLflow sends none; use
+    ``MLFLOW_TRACKING_TOKEN``) or an ambiguous ``@`` (percent-encode the userinfo)."""
+    if not has_credentials(uri):
         return uri
-    host = parts.hostname or ""
-    if parts.port:
-        host = f"{host}:{parts.port}"
-    return urlunsplit((parts.scheme, host, parts.path, parts.query, parts.fragment))
+    public = redact_uri(uri)
+    if not _is_http(uri):
+        os.environ["MLFLOW_TRACKING_URI"] = uri
+        return public
+    _prefix, strict, loose, rest, _ = split_uri(uri)
+    if strict != loose:
+        raise TrackingError(
+            f"tracking URI {public}: cannot tell where its user:password ends (a raw '/', "
+            "'?' or '#' before an '@'); percent-encode them (%2F, %3F, %23, %40) or pass the "
+            "credentials in MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD")
+    if redact_rest(rest)[1]:
+        raise TrackingError(
+            f"tracking URI {public}: MLflow sends no credentials from a URI's query; use "
+            "MLFLOW_TRACKING_TOKEN (or MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD)")
+    if strict is not None:
+        user, _, password = strict.partition(":")
+        os.environ["MLFLOW_TRACKING_USERNAME"] = unquote(user)
+        os.environ["MLFLOW_TRACKING_PASSWORD"] = unquote(password)
+    os.environ["MLFLOW_TRACKING_URI"] = public
+    return public
+
+
+def client_uri(uri: str) -> str:
+    """The URI an MLflow client of this process connects with for the public ``uri``:
+    the credentialled one in ``MLFLOW_TRACKING_URI`` if that redacts to ``uri``."""
+    env = os.environ.get("MLFLOW_TRACKING_URI")
+    if env and env != uri and redact_uri(env) == uri:
+        return env
+    return uri
+
+
+def check_tracking_server(uri: str, timeout_s: float = 5.0) -> None:
+    """One cheap authenticated request to an http(s) tracking server (any other URI: no
+    check), so an unreachable server or refused credentials are one line before Ray or
+    a run starts (``TrackingError``) instead of MLflow's minutes of retries and chained
+    tracebacks. Credentials and TLS settings as MLflow's own client reads them."""
+    if not _is_http(uri):
+        return
+    import requests
+    from mlflow.utils.credentials import read_mlflow_creds
+
+    public = redact_uri(uri)
+    creds = read_mlflow_creds()
+    headers = {}
+    if os.environ.get("MLFLOW_TRACKING_TOKEN"):
+        headers["Authorization"] = f"Bearer {os.environ['MLFLOW_TRACKING_TOKEN']}"
+    auth = (creds.username, creds.password) if creds.username and creds.password else None
+    insecure = os.environ.get("MLFLOW_TRACKING_INSECURE_TLS", "").lower() in ("1", "true")
+    verify: bool | str = os.environ.get("MLFLOW_TRACKING_SERVER_CERT_PATH") or not insecure
+    try:
+        resp = requests.get(f"{uri.rstrip('/')}/api/2.0/mlflow/experiments/search",
+                            params={"max_results": 1}, headers=headers, auth=auth,
+                            timeout=timeout_s, verify=verify, allow_redirects=False)
+    except requests.exceptions.Timeout:
+        raise TrackingError(f"tracking server {public}: no answer within {timeout_s:g} s "
+                            "(--tracking-uri / MLFLOW_TRACKING_URI)") from None
+    except requests.exceptions.SSLError:
+        raise TrackingError(f"tracking server {public}: TLS handshake failed (certificate? "
+                            "MLFLOW_TRACKING_SERVER_CERT_PATH)") from None
+    except requests.exceptions.RequestException as err:
+        found = re.findall(r"\[Errno -?\d+\] ([^'\")\]]+)", str(err))
+        reason = found[-1].strip() if found else type(err).__name__
+        raise TrackingError(f"tracking server {public} is unreachable ({reason}); check "
+                            "--tracking-uri / MLFLOW_TRACKING_URI") from None
+    if resp.status_code in (401, 403):
+        how = ("the credentials sent were refused" if auth or headers else
+               "it wants credentials and none are set")
+        raise TrackingError(f"tracking server {public}: HTTP {resp.status_code}, {how}: set "
+                            "MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD or "
+                            "MLFLOW_TRACKING_TOKEN")
+    if resp.status_code >= 300:
+        raise TrackingError(f"tracking server {public}: HTTP {resp.status_code} "
+                            f"{resp.reason} on the MLflow REST API; is it an MLflow server?")
 
 
 def sanitize_key(key: str) -> str:
@@ -156,6 +260,11 @@ class MetricQueue:
             self._rows.append((time.monotonic(), step, metrics))
             self._cond.notify()
         self.check()
+
+    def pending(self) -> int:
+        """How many rows wait to be sent."""
+        with self._cond:
+            return len(self._rows)
 
     def check(self) -> None:
         """Raise ``TrackingUnavailable`` if the queue is past its bounds."""
@@ -260,9 +369,117 @@ class MetricQueue:
         return send
 
 
+# ---- liveness: heartbeat and process identity (issue 12, part 5) -----------------------
+
+#: Unix time (s) of the run's last heartbeat: set at start and after every iteration.
+HEARTBEAT_TAG = "lle_service.heartbeat"
+#: The longest gap between two heartbeats so far (s): how long an iteration takes (at
+#: least HEARTBEAT_EVERY_S).
+HEARTBEAT_PERIOD_TAG = "lle_service.heartbeat_period_s"
+#: At most one heartbeat request per this many seconds (docs/security.md: its cost).
+HEARTBEAT_EVERY_S = 30.0
+#: JSON identity of the process writing the run: host, boot id, pid namespace, pid and
+#: start time, role ("train" or "trial").
+PROCESS_TAG = "lle_service.process"
+#: Elsewhere (another machine), a run is stale after max(STALE_AFTER_S, STALE_PERIODS x its
+#: longest iteration) without a heartbeat.
+STALE_AFTER_S = 900.0
+STALE_PERIODS = 10.0
+#: A sweep trial whose process is gone may be restarted by Tune in a new process (which
+#: re-attaches the run): wait this long before calling it dead.
+TRIAL_RESTART_GRACE_S = 300.0
+
+
+def _read(path: str) -> str | None:
+    try:
+        return Path(path).read_text().strip()
+    except OSError:
+        return None
+
+
+def _start_ticks(pid: int) -> int | None:
+    """The process's start time in clock ticks since boot (/proc/PID/stat field 22)."""
+    stat = _read(f"/proc/{pid}/stat")
+    if stat is None:
+        return None
+    return int(stat.rsplit(")", 1)[1].split()[19])
+
+
+def _machine() -> dict[str, Any]:
+    """What makes two pids comparable: same host, same boot, same pid namespace."""
+    try:
+        pid_ns = os.stat("/proc/self/ns/pid").st_ino
+    except OSError:
+        pid_ns = None
+    return {"host": socket.gethostname(), "boot_id": _read("/proc/sys/kernel/random/boot_id"),
+            "pid_ns": pid_ns}
+
+
+def process_identity(role: str) -> dict[str, Any]:
+    pid = os.getpid()
+    return {**_machine(), "pid": pid, "start": _start_ticks(pid), "role": role}
+
+
+def process_alive(identity: dict[str, Any]) -> bool | None:
+    """Whether the process of ``identity`` still runs (None: not on this machine, or not
+    decidable here). The start time guards against a recycled pid."""
+    here = _machine()
+    if not here["boot_id"] or any(identity.get(k) != here[k] for k in here):
+        return None
+    start = _start_ticks(int(identity["pid"]))
+    return start is not None and start == identity.get("start")
+
+
+def stale_reason(tags: dict[str, str], now: float | None = None) -> str | None:
+    """Why a RUNNING run with these tags is dead, or None if it may be alive (runs
+    without our heartbeat tag, e.g. of other tools, are never judged)."""
+    try:
+        beat = float(tags[HEARTBEAT_TAG])
+    except (KeyError, ValueError):
+        return None
+    now = time.time() if now is None else now
+    age = now - beat
+    try:
+        identity = json.loads(tags.get(PROCESS_TAG) or "{}")
+    except json.JSONDecodeError:
+        identity = {}
+    alive = process_alive(identity) if identity.get("pid") else None
+    if alive:
+        return None  # its process runs on this machine: a long iteration, not a death
+    if alive is False and (identity.get("role") != "trial" or age > TRIAL_RESTART_GRACE_S):
+        return (f"its process (pid {identity['pid']} on {identity.get('host')}) is gone; "
+                f"last heartbeat {age:.0f} s ago")
+    try:
+        period = float(tags.get(HEARTBEAT_PERIOD_TAG) or 0.0)
+    except ValueError:
+        period = 0.0
+    limit = max(STALE_AFTER_S, STALE_PERIODS * period)
+    if age > limit:
+        return (f"no heartbeat for {age:.0f} s (limit {limit:.0f} s): its process was "
+                "killed or lost")
+    return None
+
+
+def mark_stale_runs(client: MlflowClient, experiment_ids: list[str], *,
+                    filter_string: str = "", now: float | None = None
+                    ) -> list[tuple[str, str, str]]:
+    """End the RUNNING runs of these experiments whose process is dead (``stale_reason``)
+    as FAILED, with the reason in their ``error`` tag; returns (run id, name, reason)."""
+    query = "attributes.status = 'RUNNING'" + (f" and {filter_string}" if filter_string else "")
+    marked = []
+    for run in client.search_runs(experiment_ids, filter_string=query, max_results=1000):
+        reason = stale_reason(run.data.tags, now)
+        if reason is None:
+            continue
+        client.set_tag(run.info.run_id, "error", f"marked FAILED by lle-service: {reason}")
+        client.set_terminated(run.info.run_id, status="FAILED")
+        marked.append((run.info.run_id, run.info.run_name or "", reason))
+    return marked
+
+
 class RunTracker:
     """Owns one MLflow run. Use as a context manager: the run ends FINISHED on success,
-    FAILED on an exception, KILLED on Ctrl-C."""
+    FAILED on an exception, KILLED on Ctrl-C. ``uri`` is the public (redacted) URI."""
 
     def __init__(
         self,
@@ -275,15 +492,19 @@ class RunTracker:
         resolved_yaml: str,
         retry_budget_s: float = 600.0,
         max_queued_rows: int = 1000,
+        role: str = "train",
     ):
         self.uri = uri
-        self.client = MlflowClient(tracking_uri=uri)
+        self.client = MlflowClient(tracking_uri=client_uri(uri))
         self.experiment_id = self._experiment_id(experiment)
+        self._last_beat = self._last_iteration = time.time()
+        self._period = 0.0
         run = self.client.create_run(
             self.experiment_id,
             run_name=run_name,
             tags={**hardware_tags(), **provenance_tags(), "lle_service.version": __version__,
-                  "mlflow.runName": run_name, **tags},
+                  "mlflow.runName": run_name, HEARTBEAT_TAG: f"{self._last_beat:.0f}",
+                  PROCESS_TAG: json.dumps(process_identity(role)), **tags},
         )
         self.run_id = run.info.run_id
         flat = [Param(k, v) for k, v in flatten_params(params).items()]
@@ -299,18 +520,22 @@ class RunTracker:
             "compare them with Group by -> method, or with `lle-service report`."))
 
     @classmethod
-    def attach(cls, *, uri: str, run_id: str, retry_budget_s: float = 600.0,
-               max_queued_rows: int = 1000) -> "RunTracker":
+    def attach(cls, *, uri: str, run_id: str, role: str = "trial",
+               retry_budget_s: float = 600.0, max_queued_rows: int = 1000) -> "RunTracker":
         """Re-open an existing run (a restored sweep trial continues its own run): marks
         it RUNNING again and logs into it; nothing is created. If this attempt's code or
         versions differ from the run's provenance tags, the run is tagged
         ``provenance.restored_with`` (the report flags it as a mix)."""
         self = cls.__new__(cls)
         self.uri = uri
-        self.client = MlflowClient(tracking_uri=uri)
+        self.client = MlflowClient(tracking_uri=client_uri(uri))
         run = self.client.get_run(run_id)
         self.run_id = run.info.run_id
         self.experiment_id = run.info.experiment_id
+        self._last_beat = self._last_iteration = time.time()
+        self._period = 0.0
+        self.set_tags({HEARTBEAT_TAG: f"{self._last_beat:.0f}",
+                       PROCESS_TAG: json.dumps(process_identity(role))})
         if run.info.status != "RUNNING":
             self.client.update_run(run_id, status="RUNNING")
         changed = restored_with(dict(run.data.tags), provenance_tags())
@@ -321,6 +546,24 @@ class RunTracker:
         self.queue = MetricQueue(self.client, self.run_id, budget_s=retry_budget_s,
                                  max_rows=max_queued_rows)
         return self
+
+    def heartbeat(self) -> None:
+        """Record that the run is alive; called after every training iteration. Sends at
+        most one request per ``HEARTBEAT_EVERY_S`` and none while metric rows wait in the
+        queue (the server is slow or down: training never waits for it, issue 14); best
+        effort, as a missed beat only makes the run look older."""
+        now = time.time()
+        self._period = max(self._period, now - self._last_iteration)
+        self._last_iteration = now
+        if now - self._last_beat < HEARTBEAT_EVERY_S or self.queue.pending():
+            return
+        try:
+            self.client.log_batch(self.run_id, tags=[
+                RunTag(HEARTBEAT_TAG, f"{now:.0f}"),
+                RunTag(HEARTBEAT_PERIOD_TAG, f"{max(self._period, HEARTBEAT_EVERY_S):.1f}")])
+        except Exception:  # noqa: BLE001 - the metric queue reports a server that is gone
+            return
+        self._last_beat = now
 
     def max_logged_step(self, key: str = "env_steps") -> int:
         """The highest step of metric ``key`` in this run (-1 if none is logged)."""
@@ -370,7 +613,9 @@ class RunTracker:
             self.queue.close()
             return  # the server is what failed: nothing more can be recorded there
         try:
-            if issubclass(exc_type, KeyboardInterrupt):
+            if (issubclass(exc_type, KeyboardInterrupt)
+                    or getattr(exc_type, "run_status", "") == "KILLED"):
+                # Ctrl-C, or a stop signal (orchestration.signals.Interrupted)
                 self.set_status("KILLED")
             else:
                 self.queue.flush()

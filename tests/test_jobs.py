@@ -94,6 +94,23 @@ def test_token_lookup_is_rays(tmp_path, monkeypatch, variables, expected):
     assert find_auth_token() == expected
 
 
+def test_a_token_file_others_can_read_is_warned_about(tmp_path, monkeypatch, capsys):
+    """`ray get-auth-token --generate` writes ~/.ray/auth_token with mode 0644."""
+    monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
+    monkeypatch.delenv("RAY_AUTH_TOKEN_PATH", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    token_file = tmp_path / ".ray" / "auth_token"
+    token_file.parent.mkdir()
+    token_file.write_text("abc\n")
+    token_file.chmod(0o644)
+    assert find_auth_token() == "abc"
+    err = capsys.readouterr().err
+    assert "readable by other users (mode 0644)" in err and f"chmod 600 {token_file}" in err
+    token_file.chmod(0o600)
+    assert find_auth_token() == "abc"
+    assert capsys.readouterr().err == ""
+
+
 def test_unreadable_token_path_is_an_error(tmp_path, monkeypatch):
     from lle_service.config import ConfigError
 
@@ -126,6 +143,9 @@ def test_staged_working_dir_and_runtime_env(tmp_path):
     assert sweep_entrypoint(rel, tracking_uri="http://m:5000", storage="/s", resume=True) == (
         "python -m lle_service.cli sweep submitted/my_sweep.yaml --tracking-uri "
         "http://m:5000 --storage /s --resume")
+    assert sweep_entrypoint(rel, tracking_uri=None, storage=None, resume=False,
+                            sweep_id="x-1") == (
+        "python -m lle_service.cli sweep submitted/my_sweep.yaml --sweep-id x-1")
 
 
 @pytest.mark.integration
@@ -136,11 +156,13 @@ def test_submit_runs_a_sweep_on_a_token_protected_head(ray_head_cluster, mlflow_
     sweep.write_text(yaml.safe_dump({"name": "test-job-sweep", "base": TINY_BASE,
                                      "grid": {"seed": [0, 1]}}))
 
-    # Token auth is on: without the token the job server turns the client away.
+    # Without a token nothing is sent (issue 12, part 6): one line.
     res = lle("status", "nope", "--address", head["address"],
               env=client_env(tmp_path, None), cwd=tmp_path, timeout=120)
-    assert res.returncode == 2 and ("401" in res.stderr or "Authentication" in res.stderr), (
+    assert res.returncode == 2 and "no Ray auth token found" in res.stderr, (
         res.stdout + res.stderr)
+    assert len(res.stderr.strip().splitlines()) == 1
+    # Token auth is on: a wrong token is turned away by the job server.
     res = lle("status", "nope", "--address", head["address"],
               env=client_env(tmp_path, "not-the-token"), cwd=tmp_path, timeout=120)
     assert res.returncode == 2 and ("403" in res.stderr or "Authentication" in res.stderr), (

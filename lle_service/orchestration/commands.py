@@ -22,6 +22,17 @@ DEFAULT_JOB_STORAGE = "~/ray_results"  # a job's working_dir is temporary; this 
 # ---- train ------------------------------------------------------------------------------
 
 
+def _interrupted(command: str, stop: BaseException) -> int:
+    """One line for a command stopped by a signal, Ray shut down (no process of the
+    in-process instance is left behind), the exit code 128 + signal."""
+    import ray
+
+    ray.shutdown()
+    print(f"{command} interrupted by {stop.signal_name} {stop.message}".rstrip(),
+          file=sys.stderr, flush=True)
+    return stop.exit_code
+
+
 def run_train(args: argparse.Namespace) -> int:
     from lle_service.config import ConfigError, Experiment, apply_overrides, load_config
 
@@ -37,14 +48,24 @@ def run_train(args: argparse.Namespace) -> int:
             config.tracking.enabled = False
     except ConfigError as err:
         return print_config_errors(err.errors)
+    from lle_service.orchestration.signals import Interrupted
     from lle_service.orchestration.training import train
+    from lle_service.tracking import TrackingError
 
-    result = train(
-        config,
-        tracking_uri=args.tracking_uri,
-        ray_address=args.address,
-        progress=None if args.quiet else (lambda line: print(line, flush=True)),
-    )
+    try:
+        result = train(
+            config,
+            tracking_uri=args.tracking_uri,
+            ray_address=args.address,
+            progress=None if args.quiet else (lambda line: print(line, flush=True)),
+        )
+    except TrackingError as err:
+        return print_config_errors([f"error: {err}"])
+    except Interrupted as stop:
+        return _interrupted("train", stop)
+    except KeyboardInterrupt:  # before the stop handlers were installed: nothing started
+        print("train interrupted by SIGINT before training started", file=sys.stderr)
+        return 130
     summary = {
         "run_id": result.run_id,
         "env_steps": result.env_steps,
@@ -98,7 +119,9 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         config = _load_sweep(args.sweep, "sweep")
     except ConfigError as err:
         return print_config_errors(err.errors)
+    from lle_service.orchestration.signals import Interrupted
     from lle_service.orchestration.sweep.driver import run_sweep
+    from lle_service.tracking import TrackingError
 
     try:
         result = run_sweep(
@@ -108,6 +131,14 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         )
     except ConfigError as err:
         return print_config_errors(err.errors)
+    except TrackingError as err:
+        return print_config_errors([f"error: {err}"])
+    except Interrupted as stop:
+        stop.message += f"; continue with: lle-service sweep {args.sweep} --resume"
+        return _interrupted("sweep", stop)
+    except KeyboardInterrupt:  # before the stop handlers were installed: nothing started
+        print("sweep interrupted by SIGINT before the sweep started", file=sys.stderr)
+        return 130
     summary = {"sweep_id": result.sweep_id, "experiment_path": result.experiment_path,
                "tracking_uri": result.tracking_uri, "trials": result.trials}
     print(json.dumps(summary, indent=2), flush=True)
@@ -129,7 +160,8 @@ def register_sweep(p: argparse.ArgumentParser) -> None:
                    help="continue the newest sweep of this name under --storage "
                         "(Tuner.restore): only unfinished trials run, in their own MLflow runs")
     p.add_argument("--sweep-id", default=None,
-                   help="with --resume: the sweep to continue (default: the newest)")
+                   help="the sweep's id (default: NAME-DATE-TIME-RANDOM; with --resume: the "
+                        "newest sweep of this name)")
     p.add_argument("--tracking-uri", default=None,
                    help="MLflow tracking URI (default: base.tracking.uri, then "
                         "$MLFLOW_TRACKING_URI, then sqlite:///./mlflow.db; on --resume: "
@@ -149,10 +181,16 @@ def register_sweep(p: argparse.ArgumentParser) -> None:
 def run_submit(args: argparse.Namespace) -> int:
     from lle_service.config import ConfigError
     from lle_service.orchestration import jobs
+    from lle_service.orchestration.sweep.storage import new_sweep_id
 
+    env_uri = os.environ.get("MLFLOW_TRACKING_URI") if args.tracking_uri is None else None
     try:
         config = _load_sweep(args.sweep, "submit")
-        client = jobs.job_client(args.address)
+        jobs.refuse_credentials("--tracking-uri", args.tracking_uri)
+        jobs.refuse_credentials("$MLFLOW_TRACKING_URI", env_uri)
+        jobs.refuse_credentials("base.tracking.uri", (config.base.get("tracking") or {}).get("uri"))
+        jobs.refuse_credentials("--storage", args.storage)
+        client = jobs.job_client(args.address, insecure=args.insecure)
     except ConfigError as err:
         return print_config_errors(err.errors)
     server = getattr(client, "_server_ray_version", None)
@@ -160,22 +198,26 @@ def run_submit(args: argparse.Namespace) -> int:
     if server and server != pinned:
         print(f"warning: the cluster runs Ray {server}, the project pins {pinned}",
               file=sys.stderr)
-    env_vars = {}
-    if args.tracking_uri is None and os.environ.get("MLFLOW_TRACKING_URI"):
-        env_vars["MLFLOW_TRACKING_URI"] = os.environ["MLFLOW_TRACKING_URI"]
+    env_vars = {"MLFLOW_TRACKING_URI": env_uri} if env_uri else {}
     if not (args.tracking_uri or env_vars or (config.base.get("tracking") or {}).get("uri")):
         print("warning: no tracking URI (--tracking-uri, base.tracking.uri or "
               "$MLFLOW_TRACKING_URI): the runs go to a SQLite file in the job's working "
               "directory on the head node", file=sys.stderr)
+    # Chosen here, so `lle-service status` finds the job's MLflow runs by its sweep id.
+    sweep_id = None if args.resume else new_sweep_id(config.name)
+    metadata = {"lle_service.sweep": config.name}
+    if sweep_id:
+        metadata["lle_service.sweep_id"] = sweep_id
     with tempfile.TemporaryDirectory(prefix="lle-job-") as staging:
         rel = jobs.stage_working_dir(Path(args.sweep), Path(staging))
         entrypoint = jobs.sweep_entrypoint(rel, tracking_uri=args.tracking_uri,
-                                           storage=args.storage, resume=args.resume)
+                                           storage=args.storage, resume=args.resume,
+                                           sweep_id=sweep_id)
         job_id = client.submit_job(
             entrypoint=entrypoint,
             runtime_env=jobs.runtime_env(staging, pip=args.pip, env_vars=env_vars),
             submission_id=args.submission_id,
-            metadata={"lle_service.sweep": config.name, "lle_service.file": rel},
+            metadata={**metadata, "lle_service.file": rel},
         )
     print(f"submitted job {job_id}: {entrypoint}", flush=True)
     if args.no_wait:
@@ -195,9 +237,10 @@ def run_submit(args: argparse.Namespace) -> int:
 def run_status(args: argparse.Namespace) -> int:
     from lle_service.config import ConfigError
     from lle_service.orchestration import jobs
+    from lle_service.tracking import TrackingError
 
     try:
-        client = jobs.job_client(args.address)
+        client = jobs.job_client(args.address, insecure=args.insecure)
         info = client.get_job_info(args.job)
     except ConfigError as err:
         return print_config_errors(err.errors)
@@ -206,11 +249,19 @@ def run_status(args: argparse.Namespace) -> int:
     data = {"job": args.job, "status": str(info.status.value), "message": info.message,
             "entrypoint": info.entrypoint, "start_time": info.start_time,
             "end_time": info.end_time, "metadata": info.metadata}
+    if args.json:  # MLflow's own "View run ... at" lines would break the JSON on stdout
+        os.environ["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] = "true"
+    try:
+        marked = jobs.mark_dead_runs(info, args.job, args.tracking_uri)
+    except TrackingError as err:
+        return print_config_errors([f"error: {err}"])
     if args.json:
-        print(json.dumps(data, indent=2))
+        print(json.dumps({**data, "marked_failed": marked}, indent=2))
     else:
         print(f"{args.job}: {data['status']}" + (f" ({info.message})" if info.message else ""))
         print(f"  entrypoint: {info.entrypoint}")
+        for line in marked:
+            print(f"  {line}")
     return 0
 
 
@@ -219,7 +270,7 @@ def run_logs(args: argparse.Namespace) -> int:
     from lle_service.orchestration import jobs
 
     try:
-        client = jobs.job_client(args.address)
+        client = jobs.job_client(args.address, insecure=args.insecure)
         if args.follow:
             status = jobs.follow_job_logs(client, args.job)
             print(f"job {args.job} {status}")
@@ -234,9 +285,13 @@ def run_logs(args: argparse.Namespace) -> int:
 
 def _address_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", default=None,
-                   help="the cluster's job server, http://HEAD:8265 (default: "
-                        "$RAY_API_SERVER_ADDRESS, then $RAY_ADDRESS). The auth token comes "
-                        "from $RAY_AUTH_TOKEN, $RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token")
+                   help="the cluster's job server, https://HEAD:8265 or http://127.0.0.1:8265 "
+                        "(default: $RAY_API_SERVER_ADDRESS, then $RAY_ADDRESS). The auth "
+                        "token (required) comes from $RAY_AUTH_TOKEN, $RAY_AUTH_TOKEN_PATH or "
+                        "~/.ray/auth_token")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow plain http:// to a host that is not loopback (the token then "
+                        "crosses the network in clear text)")
 
 
 def register_submit(p: argparse.ArgumentParser) -> None:
@@ -245,7 +300,8 @@ def register_submit(p: argparse.ArgumentParser) -> None:
     p.add_argument("sweep", help="sweep YAML file")
     _address_arg(p)
     p.add_argument("--tracking-uri", default=None,
-                   help="MLflow tracking URI as seen from the cluster (default: the sweep's "
+                   help="MLflow tracking URI as seen from the cluster, without credentials "
+                        "(they are configured on the cluster; default: the sweep's "
                         "base.tracking.uri, then this shell's $MLFLOW_TRACKING_URI)")
     p.add_argument("--storage", default=DEFAULT_JOB_STORAGE,
                    help="Tune storage as seen from the cluster: a shared path or s3://... "
@@ -263,9 +319,14 @@ def register_submit(p: argparse.ArgumentParser) -> None:
 
 
 def register_status(p: argparse.ArgumentParser) -> None:
-    p.description = "Status of a Ray job submitted by `submit`."
+    p.description = ("Status of a Ray job submitted by `submit`. With a tracking URI, the "
+                     "job's MLflow runs that are dead (the job ended, or no heartbeat) are "
+                     "marked FAILED with the reason.")
     p.add_argument("job", help="job (submission) id printed by submit")
     _address_arg(p)
+    p.add_argument("--tracking-uri", default=None,
+                   help="MLflow tracking URI of the job's runs (default: $MLFLOW_TRACKING_URI; "
+                        "without either, MLflow is not looked at)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=run_status)
 

@@ -13,6 +13,12 @@ Authentication (Ray 2.60 token auth; never disabled here): the token is looked u
 Ray's own clients do (``RAY_AUTH_TOKEN``, else the file ``RAY_AUTH_TOKEN_PATH``, else
 ``~/.ray/auth_token``) and sent as ``Authorization: Bearer <token>``. It never goes into
 the job's runtime_env (job specs are visible in the dashboard). See deploy/README.md.
+
+What is never sent (issue 12, parts 2 and 6; docs/security.md): a request without a token
+(refused here: the cluster must run with token auth); the token over plain ``http://`` to a
+host that is not loopback, unless ``--insecure``; a tracking or storage URI with
+credentials (they belong in the cluster's environment: a job's entrypoint, runtime_env and
+metadata are readable by everyone who can read the dashboard).
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ PROJECT_FILES = ("lle_service", "rllib_models", "tune_configs", "pyproject.toml"
 DEFAULT_JOB_STORAGE = "~/ray_results"  # a job's working_dir is temporary; this is not
 SUBMITTED_DIR = "submitted"  # sweep files from outside the project land here
 _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
-_TERMINAL = ("SUCCEEDED", "FAILED", "STOPPED")
+TERMINAL = ("SUCCEEDED", "FAILED", "STOPPED")
 
 
 def project_root() -> Path:
@@ -72,11 +78,27 @@ def find_auth_token() -> str | None:
                                f"{err.strerror}"]) from None
         if not token:
             raise ConfigError([f"RAY_AUTH_TOKEN_PATH={path}: the file is empty"])
+        _warn_if_shared(Path(path).expanduser())
         return token
+    home_file = Path.home() / ".ray" / "auth_token"
     try:
-        return (Path.home() / ".ray" / "auth_token").read_text().strip() or None
+        token = home_file.read_text().strip() or None
     except OSError:
         return None
+    _warn_if_shared(home_file)
+    return token
+
+
+def _warn_if_shared(path: Path) -> None:
+    """A token file other users can read gives them the cluster (they can submit jobs).
+    ``ray get-auth-token --generate`` writes ~/.ray/auth_token with mode 0644."""
+    try:
+        mode = path.stat().st_mode & 0o777
+    except OSError:
+        return
+    if mode & 0o077:
+        print(f"warning: {path} is readable by other users (mode {mode:04o}); anyone who can "
+              f"read it can run jobs on the cluster: chmod 600 {path}", file=sys.stderr)
 
 
 def _address(cli_address: str | None) -> str:
@@ -91,16 +113,66 @@ def _address(cli_address: str | None) -> str:
     return address
 
 
-def job_client(address: str | None):
-    """A ``JobSubmissionClient`` for the cluster, sending the auth token if there is one."""
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_address(address: str, *, insecure: bool) -> None:
+    """Refuse to send the token in clear text: ``http://`` (or no scheme, which Ray reads
+    as http) to a host that is not loopback needs ``insecure``."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address if "://" in address else f"http://{address}")
+    if parts.scheme.lower() == "https" or insecure:
+        return
+    host = parts.hostname or ""
+    if not _is_loopback(host):
+        raise ConfigError([
+            f"--address {parts.scheme}://{parts.netloc}: the Ray auth token would cross the "
+            "network in clear text (plain http to a host that is not loopback); use https:// "
+            "(a TLS proxy in front of the dashboard, deploy/README.md), an SSH tunnel to "
+            "127.0.0.1, or pass --insecure on a network you trust"])
+
+
+def job_client(address: str | None, *, insecure: bool = False):
+    """A ``JobSubmissionClient`` for the cluster, sending the auth token (required)."""
     from ray.job_submission import JobSubmissionClient
 
+    address = _address(address)
+    check_address(address, insecure=insecure)
     token = find_auth_token()
-    headers = {"Authorization": f"Bearer {token}"} if token else None
+    if token is None:
+        raise ConfigError([
+            "no Ray auth token found (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or "
+            "~/.ray/auth_token); lle-service only talks to clusters with token "
+            "authentication: on the head node run `ray get-auth-token` and pass its output "
+            "as RAY_AUTH_TOKEN (deploy/README.md)"])
+    headers = {"Authorization": f"Bearer {token}"}
     try:
-        return JobSubmissionClient(_address(address), headers=headers)
+        return JobSubmissionClient(address, headers=headers)
     except client_errors() as err:
         raise ConfigError([explain_client_error(err, token)]) from None
+
+
+def refuse_credentials(what: str, uri: str | None) -> None:
+    """A URI that would carry credentials into the job (entrypoint, runtime_env) is an
+    error telling where they belong instead."""
+    from lle_service.redaction import has_credentials, redact_uri
+
+    if uri and has_credentials(uri):
+        raise ConfigError([
+            f"{what} {redact_uri(uri)}: carries credentials, and submit never sends them "
+            "(a job's entrypoint and environment are visible in the dashboard); configure "
+            "them on the cluster (MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD or "
+            "MLFLOW_TRACKING_TOKEN in the nodes' environment, or ~/.mlflow/credentials of "
+            "the user Ray runs as) and pass the URI without them"])
 
 
 def client_errors() -> tuple[type[BaseException], ...]:
@@ -149,10 +221,12 @@ def stage_working_dir(sweep_file: Path, dest: Path, root: Path | None = None) ->
 
 
 def sweep_entrypoint(rel_sweep: str, *, tracking_uri: str | None, storage: str | None,
-                     resume: bool) -> str:
+                     resume: bool, sweep_id: str | None = None) -> str:
     import shlex
 
     args = ["python", "-m", "lle_service.cli", "sweep", rel_sweep]
+    if sweep_id:
+        args += ["--sweep-id", sweep_id]
     if tracking_uri:
         args += ["--tracking-uri", tracking_uri]
     if storage:
@@ -187,6 +261,46 @@ def follow_job_logs(client: Any, job_id: str, poll_s: float = 2.0) -> str:
             sys.stdout.write(logs[shown:])
             sys.stdout.flush()
             shown = len(logs)
-        if status in _TERMINAL:
+        if status in TERMINAL:
             return status
         time.sleep(poll_s)
+
+
+def mark_dead_runs(info: Any, job: str, tracking_uri: str | None) -> list[str]:
+    """Mark the dead RUNNING MLflow runs of a job's sweep FAILED; one line each. A job
+    that has ended leaves none alive; a running one is judged by the runs' heartbeats
+    (``tracking.mark_stale_runs``). Needs a tracking URI (flag or environment)."""
+    from mlflow.tracking import MlflowClient
+
+    from lle_service.tracking import (
+        client_uri,
+        mark_stale_runs,
+        resolve_tracking_uri,
+        secure_tracking_uri,
+    )
+
+    metadata = info.metadata or {}
+    name, sweep_id = metadata.get("lle_service.sweep"), metadata.get("lle_service.sweep_id")
+    if not name or not (tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")):
+        return []
+    uri = secure_tracking_uri(resolve_tracking_uri(tracking_uri))
+    client = MlflowClient(tracking_uri=client_uri(uri))
+    found = client.get_experiment_by_name(name)
+    if found is None:
+        return []
+    status = str(info.status.value)
+    scope = f"tags.sweep_id = '{sweep_id}'" if sweep_id else ""
+    lines = []
+    if status in TERMINAL and sweep_id:
+        runs = client.search_runs([found.experiment_id],
+                                  filter_string=f"attributes.status = 'RUNNING' and {scope}")
+        for run in runs:
+            reason = f"its job {job} ended {status}"
+            client.set_tag(run.info.run_id, "error", f"marked FAILED by lle-service: {reason}")
+            client.set_terminated(run.info.run_id, status="FAILED")
+            lines.append(f"marked MLflow run {run.info.run_name} ({run.info.run_id}) FAILED: "
+                         f"{reason}")
+    for run_id, run_name, reason in mark_stale_runs(client, [found.experiment_id],
+                                                    filter_string=scope):
+        lines.append(f"marked MLflow run {run_name} ({run_id}) FAILED: {reason}")
+    return lines

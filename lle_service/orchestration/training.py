@@ -20,7 +20,16 @@ import torch
 from lle_service.checkpoints import write_checkpoint_files
 from lle_service.config import METHODS, Experiment
 from lle_service.rollout import rollout
-from lle_service.tracking import RunTracker, redact_uri, resolve_tracking_uri
+from lle_service.tracking import (
+    RunTracker,
+    check_tracking_server,
+    client_uri,
+    ensure_experiment,
+    mark_stale_runs,
+    redact_uri,
+    resolve_tracking_uri,
+    secure_tracking_uri,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -88,7 +97,14 @@ def _progress_line(
 
 
 def init_ray(address: str | None = None) -> None:
-    """Connect to ``address`` (or RAY_ADDRESS), else start Ray in-process."""
+    """Connect to ``address`` (or RAY_ADDRESS), else start a new Ray instance in this
+    process, bound to 127.0.0.1 (issue 12, part 6).
+
+    ``address="local"``: a bare ``ray.init()`` would *connect* to a cluster that ``ray
+    start`` left on this machine (it reads /tmp/ray/ray_current_cluster), which is not what
+    "in-process" promises. Loopback: see ``use_loopback_node_ip``;
+    ``tests/test_security_network.py`` checks every listening socket of the processes this
+    starts."""
     import ray
 
     if ray.is_initialized():
@@ -98,7 +114,26 @@ def init_ray(address: str | None = None) -> None:
     if address:
         ray.init(address=address, logging_level=logging.ERROR)
     else:
-        ray.init(include_dashboard=False, logging_level=logging.ERROR)
+        use_loopback_node_ip()
+        ray.init(address="local", include_dashboard=False, logging_level=logging.ERROR,
+                 _node_ip_address="127.0.0.1")
+
+
+def use_loopback_node_ip() -> None:
+    """Make a Ray instance started here use 127.0.0.1 as its node IP.
+
+    Workaround (Ray 2.60): ``ray.init(_node_ip_address="127.0.0.1")`` maps a loopback
+    address to the machine's routable IP (``services.resolve_ip_for_localhost``), unless
+    ``ray_constants.ENABLE_RAY_CLUSTER`` is off (Ray's own switch for single-machine
+    Windows/macOS, read from ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER`` when ``ray`` is
+    imported). With the node IP on loopback, the raylet, the agents and the autoscaler's
+    and dashboard's Prometheus endpoints bind to 127.0.0.1 instead of the routable IP or
+    0.0.0.0. Only for an instance this process starts: never when connecting to a cluster.
+    """
+    from ray._private import ray_constants
+
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # processes Ray starts from here
+    ray_constants.ENABLE_RAY_CLUSTER = False
 
 
 @dataclass
@@ -145,6 +180,7 @@ class TrainingLoop:
         state: LoopState | None = None,
         log_after_step: int = -1,
         started_at: float | None = None,
+        should_stop: Callable[[], bool] = lambda: False,
     ):
         self.experiment = experiment
         self.algo = algo
@@ -157,6 +193,10 @@ class TrainingLoop:
         self.started_at = started_at
         self.history: list[dict[str, float]] = []
         self.done = False
+        # Checked before every iteration: a stop signal (train) or a stop request (sweep)
+        # ends the loop between iterations, where the algorithm's state is consistent.
+        self.should_stop = should_stop
+        self.stopped = False
 
     def _evaluate(self) -> dict[str, float]:
         exp = self.experiment
@@ -185,6 +225,9 @@ class TrainingLoop:
             self.done = True
             return
         while True:
+            if self.should_stop():
+                self.stopped = True
+                return
             result = self.algo.train()
             now = time.perf_counter()
             env_results = result.get(ENV_RUNNER_RESULTS, {})
@@ -223,8 +266,10 @@ class TrainingLoop:
                 row.update(st.eval_metrics)
             st.wall_s, t_start = wall(time.perf_counter()), time.perf_counter()
             self.history.append(row)
-            if self.tracker and st.steps > self.log_after_step:
-                self.tracker.log_metrics(row, step=st.steps)
+            if self.tracker:
+                if st.steps > self.log_after_step:
+                    self.tracker.log_metrics(row, step=st.steps)
+                self.tracker.heartbeat()
             mean_sps = st.steps / max(st.wall_s, 1e-9)
             self.say(_progress_line(st.steps, total, row.get("train/episode_return_mean"),
                                     st.eval_metrics.get("eval/episode_return_mean"),
@@ -263,6 +308,29 @@ def run_params(experiment: Experiment) -> dict[str, Any]:
     return experiment.model_dump(mode="json", exclude=exclude)
 
 
+def open_tracking(cli_uri: str | None, config_uri: str | None) -> str:
+    """The public tracking URI of a command that trains (``train``, ``sweep``): its
+    credentials moved into this process's environment, an http(s) server checked once
+    (``TrackingError``: one line), all before Ray starts."""
+    uri = secure_tracking_uri(resolve_tracking_uri(cli_uri, config_uri))
+    check_tracking_server(client_uri(uri))
+    return uri
+
+
+def report_stale_runs(uri: str, experiment: str, say: Callable[[str], None],
+                      filter_string: str = "") -> str:
+    """Mark the dead RUNNING runs of MLflow experiment ``experiment`` FAILED (their
+    heartbeat: ``tracking.mark_stale_runs``), one line each; returns the experiment id."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=client_uri(uri))
+    experiment_id = ensure_experiment(client, experiment)
+    for run_id, name, reason in mark_stale_runs(client, [experiment_id],
+                                                filter_string=filter_string):
+        say(f"marked MLflow run {name} ({run_id}) FAILED: {reason}")
+    return experiment_id
+
+
 def train(
     experiment: Experiment,
     *,
@@ -270,18 +338,32 @@ def train(
     ray_address: str | None = None,
     progress: Callable[[str], None] | None = print,
 ) -> TrainResult:
-    """Train one experiment to ``stop.env_steps``; logs to MLflow unless disabled."""
+    """Train one experiment to ``stop.env_steps``; logs to MLflow unless disabled.
+
+    SIGINT / SIGTERM (``orchestration.signals``): the run stops after the current
+    iteration, saves its checkpoint, ends KILLED in MLflow and ``Interrupted`` is raised
+    (the command line turns it into one line and exit code 130 / 143)."""
     from lle_service.builder import build_algorithm_config, seed_everything
+    from lle_service.orchestration.signals import StopSignals
 
     say = progress or (lambda _line: None)
+    uri = None
+    if experiment.tracking.enabled:  # before Ray: a bad URI or server is one line
+        uri = open_tracking(tracking_uri, experiment.tracking.uri)
+        report_stale_runs(uri, experiment.tracking.experiment, say)
     torch.set_num_threads(experiment.sac.torch_threads)
     seed_everything(experiment.seed)
     config = build_algorithm_config(experiment)
-    init_ray(ray_address)
+    with StopSignals() as stop:
+        init_ray(ray_address)
+        stop.install()  # Ray's start may have replaced the handlers
+        return _train(experiment, config, uri, stop, say)
 
+
+def _train(experiment: Experiment, config: Any, uri: str | None, stop: Any,
+           say: Callable[[str], None]) -> TrainResult:
     tracker = None
-    if experiment.tracking.enabled:
-        uri = resolve_tracking_uri(tracking_uri, experiment.tracking.uri)
+    if uri is not None:
         tracker = RunTracker(
             uri=uri,
             experiment=experiment.tracking.experiment,
@@ -303,12 +385,17 @@ def train(
         nonlocal loop, checkpoint_path
         algo = config.build_algo()
         try:
-            loop = TrainingLoop(experiment, algo, tracker=tracker, say=say, started_at=t_start)
+            loop = TrainingLoop(experiment, algo, tracker=tracker, say=say, started_at=t_start,
+                                should_stop=lambda: stop.requested)
             for _row in loop.iterations():
                 pass
             checkpoint_path = _save_checkpoint(algo, experiment, tracker)
         finally:
             algo.stop()
+        if loop.stopped:
+            killed = f"; MLflow run {tracker.run_id} marked KILLED" if tracker else ""
+            stop.raise_if_requested(
+                f"at {loop.state.steps:,} env steps; checkpoint {checkpoint_path}{killed}")
 
     if tracker:
         with tracker:

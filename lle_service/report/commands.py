@@ -25,26 +25,56 @@ def _int_at_least(minimum: int) -> Callable[[str], int]:
     return parse
 
 
+def _error(err: BaseException) -> int:
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+
+
+def _out_dir(arg: str | None, default: Path) -> Path:
+    """--out, checked before any work (``report.output``: raises OutputError)."""
+    from lle_service.report.output import check_out_dir
+
+    out = Path(arg) if arg else default
+    check_out_dir(out)
+    return out
+
+
+def _tracking_uri(cli_uri: str | None, stored_uri: str | None = None) -> str:
+    """The public tracking URI (credentials moved into this process's environment, so
+    MLflow's own messages cannot show them: ``lle_service.tracking``)."""
+    from lle_service.tracking import resolve_tracking_uri, secure_tracking_uri
+
+    return secure_tracking_uri(resolve_tracking_uri(cli_uri, stored_uri))
+
+
 def run_report(args: argparse.Namespace) -> int:
+    from lle_service.report.output import OutputError, staged_output
+
+    try:
+        out = _out_dir(args.out, Path("reports") / slug(args.experiment or args.sweep_id))
+    except OutputError as err:
+        return _error(err)
     from lle_service.report.build import build_report
     from lle_service.report.context import ReportOptions
     from lle_service.report.data import ReportError, RunSource
+    from lle_service.tracking import TrackingError
 
     source = RunSource(experiment=args.experiment, sweep_id=args.sweep_id)
-    out = Path(args.out or Path("reports") / slug(args.experiment or args.sweep_id))
-    options = ReportOptions(
-        source=source, out=out, tracking_uri=args.tracking_uri, metric=args.metric,
-        grid_points=args.grid_points, normalization=args.normalize,
-        bootstrap_reps=args.bootstrap_reps, bootstrap_seed=args.bootstrap_seed,
-        checkpoints=not args.no_checkpoints, checkpoint_seeds=args.checkpoint_seeds,
-        episodes=args.episodes, log=not args.no_log,
-    )
     try:
-        result = build_report(options)
-    except ReportError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(f"wrote {result.page} ({len(result.included)} run(s) averaged in)")
+        tracking_uri = _tracking_uri(args.tracking_uri)
+        with staged_output(out, "report") as staging:
+            options = ReportOptions(
+                source=source, out=staging, tracking_uri=tracking_uri, metric=args.metric,
+                grid_points=args.grid_points, normalization=args.normalize,
+                bootstrap_reps=args.bootstrap_reps, bootstrap_seed=args.bootstrap_seed,
+                checkpoints=not args.no_checkpoints, checkpoint_seeds=args.checkpoint_seeds,
+                episodes=args.episodes, log=not args.no_log,
+            )
+            result = build_report(options)
+    except (ReportError, OutputError, TrackingError) as err:
+        return _error(err)
+    print(f"wrote {out / result.page.relative_to(staging)} "
+          f"({len(result.included)} run(s) averaged in)")
     for record, reason in result.excluded:
         print(f"left out {record.name} ({record.run_id}): {reason}")
     if result.report_run_id:
@@ -66,8 +96,9 @@ def register_report(p: argparse.ArgumentParser) -> None:
                    help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, then "
                         "sqlite:///./mlflow.db)")
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="report folder (default: reports/NAME); a previous report there is "
-                        "replaced, any other non-empty folder refused")
+                   help="report folder (default: reports/NAME): a new or empty folder, or one "
+                        "an earlier report/attention wrote (only the files its manifest "
+                        "lists are replaced); any other non-empty folder is refused")
     p.add_argument("--metric", default=DEFAULT_METRIC, metavar="KEY",
                    help=f"metric of the learning curves and final scores (default {DEFAULT_METRIC});"
                         " the matching <prefix>/success_rate is plotted where logged")
@@ -94,22 +125,29 @@ def register_report(p: argparse.ArgumentParser) -> None:
 
 
 def run_attention(args: argparse.Namespace) -> int:
-    from lle_service.report.attention import attention_report
-    from lle_service.tracking import log_artifacts_to_run
+    from lle_service.report.output import OutputError, staged_output
 
-    out = Path(args.out or Path(args.checkpoint) / "attention")
     try:
-        maps, files, meta = attention_report(args.checkpoint, episodes=args.episodes,
-                                             out_dir=out, env_name=args.env)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        out = _out_dir(args.out, Path(args.checkpoint) / "attention")
+    except OutputError as err:
+        return _error(err)
+    from lle_service.report.attention import attention_report
+    from lle_service.tracking import TrackingError, log_artifacts_to_run
+
+    logged = None
+    try:
+        with staged_output(out, "attention") as staging:
+            maps, files, meta = attention_report(args.checkpoint, episodes=args.episodes,
+                                                 out_dir=staging, env_name=args.env)
+            if not args.no_tracking and meta.get("run_id"):
+                uri = _tracking_uri(args.tracking_uri, meta.get("tracking_uri"))
+                logged = log_artifacts_to_run(meta["run_id"], staging, "attention", cli_uri=uri)
+    except (FileNotFoundError, ValueError, TrackingError) as err:  # OutputError: a ValueError
+        return _error(err)
     for path in files:
-        print(f"wrote {path}")
-    if not args.no_tracking and meta.get("run_id"):
-        uri = log_artifacts_to_run(meta["run_id"], out, "attention",
-                                   cli_uri=args.tracking_uri, stored_uri=meta.get("tracking_uri"))
-        print(f"logged to MLflow run {meta['run_id']} at {uri} under attention/")
+        print(f"wrote {out / path.relative_to(staging)}")
+    if logged:
+        print(f"logged to MLflow run {meta['run_id']} at {logged} under attention/")
     return 0
 
 
@@ -122,7 +160,10 @@ def register_attention(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", default=None,
                    help="environment to roll out in (default: the run's own)")
     p.add_argument("--episodes", type=int, default=3, help="episodes to average (default 3)")
-    p.add_argument("--out", default=None, help="output folder (default: CHECKPOINT/attention)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default: CHECKPOINT/attention): a new or empty folder, "
+                        "or one an earlier report/attention wrote (only the files its manifest "
+                        "lists are replaced)")
     p.add_argument("--tracking-uri", default=None,
                    help="MLflow tracking URI (default: the one the run used, then "
                         "$MLFLOW_TRACKING_URI, then sqlite:///./mlflow.db)")

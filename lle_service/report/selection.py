@@ -3,7 +3,6 @@ variant and seed; everything else is listed with its reason."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -22,7 +21,7 @@ if TYPE_CHECKING:
     pass
 
 # ---- selecting runs -------------------------------------------------------------------
-from lle_service.report.context import PAGE_FILE, Entry
+from lle_service.report.context import Entry
 
 
 def swept_by_group(records: list[RunRecord]) -> dict[tuple[str, str], list[str]]:
@@ -57,11 +56,10 @@ def place_runs(
 
 
 def prepare_out_dir(out: Path) -> Path:
-    """An empty folder at ``out``: a previous report there is replaced; any other non-empty
-    folder is refused."""
-    if out.exists() and any(out.iterdir()):
-        if not (out / PAGE_FILE).exists():
-            raise ReportError(f"{out} exists and is not a report folder; choose another --out")
-        shutil.rmtree(out)
+    """The folder a report is built in: it must be empty (the command line builds in a
+    fresh staging folder and publishes it to --out: ``report.output``). Nothing is ever
+    deleted here (issue 12, part 4)."""
     out.mkdir(parents=True, exist_ok=True)
+    if any(out.iterdir()):
+        raise ReportError(f"{out} is not empty; a report is built in an empty folder")
     return out

@@ -1,8 +1,9 @@
 """``lle-service sweep``: a sweep file as one Ray Tune experiment.
 
 Modules: ``specs`` (grid points -> trial specs and resources), ``trainable`` (one Tune
-trial), ``mlflow_status`` (driver-side MLflow bookkeeping), ``storage`` (the sweep record
-and where Tune keeps its state), ``driver`` (``run_sweep``); the command line is in ``orchestration.commands``.
+trial), ``mlflow_status`` (driver-side MLflow bookkeeping), ``storage`` (the sweep record,
+the stop request and where Tune keeps its state), ``stop`` (checkpoint the running trials on
+a stop signal), ``driver`` (``run_sweep``); the command line is in ``orchestration.commands``.
 
 One Tune trial per grid point (``tune.grid_search`` over the expanded, validated
 experiments), each trial one MLflow run in the MLflow experiment named after the sweep,
@@ -26,6 +27,9 @@ Resume
     ``lle-service sweep FILE --resume`` restores the newest sweep of that name there with
     ``Tuner.restore`` (a new ``Tuner`` would start over): finished trials stay finished,
     unfinished and errored ones continue from their last checkpoint in their own MLflow
-    runs. Runs of trials interrupted by Ctrl-C are marked KILLED and RUNNING again on
-    resume; a driver killed outright leaves them RUNNING until the resume finishes them.
+    runs. On SIGINT / SIGTERM the driver first has every running trial checkpoint its
+    current state (``stop``), then ends the Tune run; the runs are marked KILLED and RUNNING
+    again on resume. A driver killed outright leaves them RUNNING until a resume re-attaches
+    them, or until ``train`` / ``sweep`` / ``status`` find their heartbeat stale and mark
+    them FAILED (``lle_service.tracking.mark_stale_runs``).
 """

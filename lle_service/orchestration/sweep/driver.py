@@ -26,6 +26,7 @@ from lle_service.orchestration.sweep.specs import (
     trial_specs,
 )
 from lle_service.orchestration.sweep.storage import (
+    clear_stop_request,
     latest_sweep_id,
     new_sweep_id,
     read_sweep_record,
@@ -67,10 +68,20 @@ def run_sweep(
     storage: str | None = None,
     say: Callable[[str], None] = print,
 ) -> SweepResult:
-    """Run (or, with ``resume``, continue) a sweep with Ray Tune; see the module doc."""
-    from lle_service.orchestration.training import init_ray
-    from lle_service.tracking import ensure_experiment, redact_uri, resolve_tracking_uri
+    """Run (or, with ``resume``, continue) a sweep with Ray Tune; see the module doc.
 
+    SIGINT / SIGTERM (``orchestration.signals``): every running trial reports a checkpoint
+    of its current state (``sweep.stop``), Tune saves the experiment, the sweep's RUNNING
+    runs end KILLED and ``Interrupted`` is raised; ``--resume`` continues from there."""
+    import re
+
+    from lle_service.orchestration.signals import StopSignals
+    from lle_service.orchestration.training import init_ray, open_tracking
+
+    if sweep_id is not None and (not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.=-]{0,254}", sweep_id)
+                                 or ".." in sweep_id):
+        # It names a folder under the storage root: no separators, no climbing out.
+        raise ConfigError([f"--sweep-id {sweep_id[:100]!r}: letters, digits and _ . = - only"])
     specs = trial_specs(sweep)  # validated (ConfigError) before Ray or MLflow start
     digest = specs_digest(specs)
     root = storage_root(storage)
@@ -87,30 +98,53 @@ def run_sweep(
                 f"--resume: the sweep file's trials differ from those of sweep {sweep_id} "
                 "(the grid or base changed); resume with the file it started from, or "
                 "start a new sweep without --resume"])
-        uri = _absolute_tracking_uri(tracking_uri or record["tracking_uri"])
+        uri = open_tracking(tracking_uri or record["tracking_uri"], None)
     else:
         sweep_id = sweep_id or new_sweep_id(sweep.name)
-        uri = _absolute_tracking_uri(resolve_tracking_uri(tracking_uri, base_tracking.get("uri")))
+        uri = open_tracking(tracking_uri, base_tracking.get("uri"))
+    # From here on ``uri`` is public: it goes into the sweep record, Tune's param_space
+    # (every trial's params.json and the experiment state) and MLflow tags; the trials get
+    # its credentials from the environment they inherit (lle_service.tracking).
+    uri = _absolute_tracking_uri(uri)
 
-    init_ray(ray_address)
+    # Tune installs its own SIGINT handler in tune.run (overriding an ignored SIGINT);
+    # ours (StopSignals) decides, and tells Tune through its SIGUSR1 handler.
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
     os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"  # see tune_callbacks
+    with StopSignals() as stop:
+        init_ray(ray_address)
+        stop.install()  # Ray's start may have replaced the handlers
+        return _run(sweep, specs, digest, root, sweep_id, uri, resume, stop, say)
+
+
+def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, sweep_id: str,
+         uri: str, resume: bool, stop: Any, say: Callable[[str], None]) -> SweepResult:
+    """``run_sweep`` once Ray runs and the stop signals are caught."""
     from mlflow.tracking import MlflowClient
     from ray import tune
 
+    from lle_service.orchestration.sweep.stop import stop_callback
+    from lle_service.orchestration.training import report_stale_runs
+    from lle_service.tracking import client_uri, ensure_experiment, redact_uri
+
     tracked = any(s["experiment"]["tracking"]["enabled"] for s in specs)
     if tracked:  # created here, so a local store's artifacts land in *this* cwd
-        ensure_experiment(MlflowClient(tracking_uri=uri), sweep.name,
+        ensure_experiment(MlflowClient(tracking_uri=client_uri(uri)), sweep.name,
                           description=sweep_description(sweep, len(specs)))
+        report_stale_runs(uri, sweep.name, say)
     if not resume:
         write_sweep_record(root, sweep_id, {
             "sweep_id": sweep_id, "name": sweep.name, "digest": digest,
             "tracking_uri": uri, "num_trials": len(specs),
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    else:
+        clear_stop_request(root, sweep_id)  # the one that interrupted the previous driver
     experiment_path = f"{root.rstrip('/')}/{sweep_id}"
     say(f"sweep {sweep_id}: {len(specs)} trial(s), MLflow experiment '{sweep.name}' at "
         f"{redact_uri(uri)}, Tune experiment {experiment_path}")
 
     callback = status_callback(uri, sweep.name, sweep_id)
+    stopper = stop_callback(stop, root, sweep_id)
     trainable = tune.with_resources(
         sweep_trainable,
         trial_resources(sweep.resources_per_trial.cpus, sweep.resources_per_trial.gpus))
@@ -123,7 +157,7 @@ def run_sweep(
             experiment_path, trainable=trainable, resume_unfinished=True,
             resume_errored=True, restart_errored=False,
         )
-        _restore_callbacks(tuner, tune_callbacks(callback))
+        _restore_callbacks(tuner, tune_callbacks(callback, stopper))
     else:
         axes = sweep_axes(sweep)
         # A grid_search per axis: Tune's product of them is exactly the expanded grid
@@ -131,6 +165,7 @@ def run_sweep(
         param_space = {path: tune.grid_search(values) for path, values in axes}
         param_space["sweep"] = {
             "sweep_id": sweep_id, "name": sweep.name, "tracking_uri": uri,
+            "storage_root": root,  # where a trial looks for the driver's stop request
             # JSON text: one line in Tune's per-trial config printout.
             "base": json.dumps(sweep.base), "axes": [path for path, _ in axes],
             "checkpoint_every": sweep.checkpoint.every_iterations,
@@ -150,11 +185,16 @@ def run_sweep(
                 failure_config=tune.FailureConfig(max_failures=sweep.max_failures),
                 checkpoint_config=tune.CheckpointConfig(
                     num_to_keep=sweep.checkpoint.num_to_keep),
-                callbacks=tune_callbacks(callback),
+                callbacks=tune_callbacks(callback, stopper),
                 verbose=1,  # the status table; no per-trial config/result dumps
             ),
         )
     grid = tuner.fit()
+    if stop.requested:
+        killed = _mark_killed(client_uri(uri), sweep.name, sweep_id, stop.signum)
+        stop.raise_if_requested(
+            f"after {len(stopper.checkpointed)} running trial(s) saved a checkpoint; "
+            f"{killed} MLflow run(s) marked KILLED")
 
     trials = []
     for result in grid:
@@ -181,6 +221,26 @@ def _error_line(error: BaseException) -> str:
     return (lines[-1] if lines else type(error).__name__)[:500]
 
 
+def _mark_killed(uri: str, experiment: str, sweep_id: str, signum: int) -> int:
+    """End the sweep's RUNNING MLflow runs KILLED (an interrupted sweep); returns how many.
+    Tune's own end-of-experiment callback sees the stopped trials as TERMINATED."""
+    import signal
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)  # uri: client_uri(public URI)
+    found = client.get_experiment_by_name(experiment)
+    if found is None:
+        return 0
+    runs = client.search_runs(
+        [found.experiment_id],
+        filter_string=f"attributes.status = 'RUNNING' and tags.sweep_id = '{sweep_id}'")
+    for run in runs:
+        client.set_tag(run.info.run_id, "lle_service.stopped_by", signal.Signals(signum).name)
+        client.set_terminated(run.info.run_id, status="KILLED")
+    return len(runs)
+
+
 def _finite(value: Any) -> float | None:
     try:
         value = float(value)
@@ -201,14 +261,14 @@ def sweep_description(sweep: Sweep, num_trials: int) -> str:
             f"--experiment {sweep.name}`.")
 
 
-def tune_callbacks(status: Any) -> list[Any]:
-    """Our MLflow status callback plus Tune's JSON and CSV result loggers, without its
+def tune_callbacks(*ours: Any) -> list[Any]:
+    """Our callbacks (MLflow status, stop request) plus Tune's JSON and CSV result loggers, without its
     TensorBoard logger: the driver then prints no "visualize with TensorBoard" hint for a
     TensorBoard that is not installed (MLflow is where runs are compared). Tune adds its
     loggers itself unless TUNE_DISABLE_AUTO_CALLBACK_LOGGERS is set (run_sweep sets it)."""
     from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
 
-    return [status, JsonLoggerCallback(), CSVLoggerCallback()]
+    return [*ours, JsonLoggerCallback(), CSVLoggerCallback()]
 
 
 def _restore_callbacks(tuner: Any, callbacks: list[Any]) -> None:

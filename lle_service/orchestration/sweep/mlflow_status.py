@@ -20,6 +20,16 @@ def _last_error_line(trial: Any) -> str | None:
         return None
 
 
+def _client(uri: str) -> Any:
+    """An MLflow client for the sweep's public URI (credentials from the environment:
+    ``lle_service.tracking``)."""
+    from mlflow.tracking import MlflowClient
+
+    from lle_service.tracking import client_uri
+
+    return MlflowClient(tracking_uri=client_uri(uri))
+
+
 def status_callback(tracking_uri: str, experiment: str, sweep_id: str) -> Any:
     """A ``tune.Callback`` doing ``_MlflowStatus``'s bookkeeping (built here so that
     importing this module does not import Ray Tune)."""
@@ -40,9 +50,7 @@ class _MlflowStatus:
         self.statuses: dict[str, str] = {}
 
     def _runs(self, trial: Any) -> list[Any]:
-        from mlflow.tracking import MlflowClient
-
-        client = MlflowClient(tracking_uri=self.tracking_uri)
+        client = _client(self.tracking_uri)
         found = client.get_experiment_by_name(self.experiment)
         if found is None:
             return []
@@ -59,18 +67,14 @@ class _MlflowStatus:
 
     def on_trial_recover(self, iteration, trials, trial, **info):
         def tag():
-            from mlflow.tracking import MlflowClient
-
-            client = MlflowClient(tracking_uri=self.tracking_uri)
+            client = _client(self.tracking_uri)
             for run in self._runs(trial):
                 client.set_tag(run.info.run_id, "tune.num_failures", str(trial.num_failures))
         self._safely("recover", tag)
 
     def on_trial_error(self, iteration, trials, trial, **info):
         def fail():
-            from mlflow.tracking import MlflowClient
-
-            client = MlflowClient(tracking_uri=self.tracking_uri)
+            client = _client(self.tracking_uri)
             error = _last_error_line(trial)
             for run in self._runs(trial):
                 client.set_tag(run.info.run_id, "tune.num_failures", str(trial.num_failures))
@@ -82,9 +86,7 @@ class _MlflowStatus:
 
     def on_trial_complete(self, iteration, trials, trial, **info):
         def finish():
-            from mlflow.tracking import MlflowClient
-
-            client = MlflowClient(tracking_uri=self.tracking_uri)
+            client = _client(self.tracking_uri)
             for run in self._runs(trial):
                 if run.info.status in _RUNNING_STATUSES:
                     client.set_terminated(run.info.run_id, status="FINISHED")
@@ -93,9 +95,7 @@ class _MlflowStatus:
 
     def on_experiment_end(self, trials, **info):
         def kill():
-            from mlflow.tracking import MlflowClient
-
-            client = MlflowClient(tracking_uri=self.tracking_uri)
+            client = _client(self.tracking_uri)
             for trial in trials:
                 if trial.status in ("TERMINATED", "ERROR"):
                     continue

@@ -1,5 +1,9 @@
 """Where a sweep keeps its state: the storage root (a local path or s3://...), the sweep
-record next to Tune's experiment folder, and sweep ids."""
+record next to Tune's experiment folder, the driver's stop request, and sweep ids.
+
+Nothing secret is written here: the record holds the public tracking URI, and a storage
+URI with credentials in it is refused (Tune writes the storage path into its experiment
+state; object-store keys belong in the environment, e.g. AWS_ACCESS_KEY_ID)."""
 
 from __future__ import annotations
 
@@ -14,6 +18,8 @@ logger = logging.getLogger(__name__)
 
 #: What the driver records about a sweep in its Tune experiment folder.
 SWEEP_FILE = "lle_sweep.json"
+#: Written by an interrupted driver; running trials checkpoint and wait when they see it.
+STOP_FILE = "lle_stop_request.json"
 DEFAULT_STORAGE = "ray_results"
 
 
@@ -22,7 +28,16 @@ def _is_uri(path: str) -> bool:
 
 
 def storage_root(storage: str | None) -> str:
+    """The storage root as an absolute path or a URI (``ConfigError`` if it carries
+    credentials)."""
+    from lle_service.config import ConfigError
+    from lle_service.redaction import has_credentials, redact_uri
+
     storage = storage or os.environ.get("LLE_SERVICE_STORAGE") or DEFAULT_STORAGE
+    if _is_uri(storage) and has_credentials(storage):
+        raise ConfigError([f"--storage {redact_uri(storage)}: credentials in a storage URI "
+                           "would be written into Tune's experiment state; put them in the "
+                           "environment (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, ...)"])
     return storage if _is_uri(storage) else str(Path(storage).expanduser().resolve())
 
 
@@ -72,3 +87,31 @@ def latest_sweep_id(root: str, name: str) -> str | None:
 
 def new_sweep_id(name: str) -> str:
     return f"{name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.urandom(2).hex()}"
+
+
+def _stop_path(root: str, sweep_id: str) -> tuple[Any, str]:
+    fs, base = _fs(root)
+    return fs, f"{base.rstrip('/')}/{sweep_id}/{STOP_FILE}"
+
+
+def write_stop_request(root: str, sweep_id: str, signal_name: str) -> None:
+    fs, path = _stop_path(root, sweep_id)
+    with fs.open_output_stream(path) as f:
+        f.write(json.dumps({"signal": signal_name, "time": time.time()}).encode())
+
+
+def stop_requested(root: str, sweep_id: str) -> bool:
+    """Whether the sweep's driver asks its trials to checkpoint and stop (one stat of
+    the storage per training iteration)."""
+    import pyarrow.fs
+
+    fs, path = _stop_path(root, sweep_id)
+    return fs.get_file_info(path).type != pyarrow.fs.FileType.NotFound
+
+
+def clear_stop_request(root: str, sweep_id: str) -> None:
+    import pyarrow.fs
+
+    fs, path = _stop_path(root, sweep_id)
+    if fs.get_file_info(path).type != pyarrow.fs.FileType.NotFound:
+        fs.delete_file(path)

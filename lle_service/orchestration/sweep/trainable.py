@@ -27,10 +27,10 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
     from mlflow.tracking import MlflowClient
 
     from lle_service.orchestration.training import run_params, run_tags
-    from lle_service.tracking import RunTracker
+    from lle_service.tracking import RunTracker, client_uri
 
     if run_id is None:
-        client = MlflowClient(tracking_uri=tracking_uri)
+        client = MlflowClient(tracking_uri=client_uri(tracking_uri))
         found = client.get_experiment_by_name(experiment.tracking.experiment)
         if found is not None:
             runs = client.search_runs(
@@ -42,7 +42,7 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
     queue = {"retry_budget_s": experiment.tracking.retry_budget_s,
              "max_queued_rows": experiment.tracking.max_queued_rows}
     if run_id is not None:
-        return RunTracker.attach(uri=tracking_uri, run_id=run_id, **queue)
+        return RunTracker.attach(uri=tracking_uri, run_id=run_id, role="trial", **queue)
     return RunTracker(
         uri=tracking_uri,
         experiment=experiment.tracking.experiment,
@@ -50,6 +50,7 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
         params=run_params(experiment),
         tags={**run_tags(experiment, tracking_uri), "sweep_id": sweep_id, "trial_id": trial_id},
         resolved_yaml=experiment.resolved_yaml(),
+        role="trial",
         **queue,
     )
 
@@ -136,6 +137,20 @@ def quiet_trial_logs() -> None:
         logging.getLogger(name).setLevel(logging.WARNING)
 
 
+#: A trial that checkpointed on the driver's stop request waits at most this long for
+#: Tune to stop it (the driver gives up waiting for trials after STOP_GRACE_S).
+_STOP_WAIT_S = 3600.0
+
+
+def _wait_to_be_stopped() -> None:
+    import time
+
+    deadline = time.monotonic() + _STOP_WAIT_S
+    while time.monotonic() < deadline:
+        time.sleep(1.0)
+    raise RuntimeError("the sweep's driver asked this trial to stop but never stopped it")
+
+
 def sweep_trainable(config: dict[str, Any]) -> None:
     """One trial: train the grid point of ``config``, restoring from the trial's
     Tune checkpoint if there is one, and report results and checkpoints to Tune."""
@@ -144,6 +159,7 @@ def sweep_trainable(config: dict[str, Any]) -> None:
 
     from lle_service.builder import build_algorithm_config, seed_everything
     from lle_service.checkpoints import write_checkpoint_files
+    from lle_service.orchestration.sweep.storage import stop_requested
     from lle_service.orchestration.training import LoopState, TrainingLoop
     from lle_service.tracking import TrackingUnavailable, redact_uri
 
@@ -183,8 +199,11 @@ def sweep_trainable(config: dict[str, Any]) -> None:
                                   "tune.restored_from_env_steps": state.steps})
         log_after = tracker.max_logged_step() if tracker else -1
         overhead.add("tracking_setup", t0)
-        loop = TrainingLoop(experiment, algo, tracker=tracker, state=state,
-                            log_after_step=log_after)
+        root = meta.get("storage_root")  # absent in sweeps started before stop requests
+        loop = TrainingLoop(
+            experiment, algo, tracker=tracker, state=state, log_after_step=log_after,
+            should_stop=(lambda: stop_requested(root, meta["sweep_id"])) if root else (
+                lambda: False))
         every = int(meta["checkpoint_every"])
 
         def report(row: dict[str, float], with_checkpoint: bool) -> None:
@@ -215,6 +234,12 @@ def sweep_trainable(config: dict[str, Any]) -> None:
             rows += 1
             report(row, loop.done or loop.state.iterations % every == 0)
             t0 = time.perf_counter()
+        if loop.stopped:
+            # The driver was interrupted (sweep.stop): checkpoint where we are, then wait
+            # to be stopped; returning would make Tune count the trial as finished.
+            report({"env_steps": loop.state.steps, "updates": loop.state.updates,
+                    "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True)
+            _wait_to_be_stopped()
         if rows == 0:  # restored from the final checkpoint: nothing left to train
             report({"env_steps": loop.state.steps, "updates": loop.state.updates,
                     "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True)
