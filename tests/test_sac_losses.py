@@ -97,7 +97,7 @@ def test_critic_actor_and_alpha_losses_are_the_sac_formulas():
     logp, q_min = torch.randn(32, requires_grad=True), torch.randn(32, requires_grad=True)
     alpha = torch.tensor(0.1, requires_grad=True)
     value = actor_loss(logp, q_min, alpha)
-    assert math.isclose(float(value), float((0.1 * logp - q_min).mean().detach()), rel_tol=1e-6)
+    assert math.isclose(float(value.detach()), float((0.1 * logp - q_min).mean().detach()), rel_tol=1e-6)
     value.backward()
     assert alpha.grad is None  # alpha is a constant in the actor loss
     torch.testing.assert_close(logp.grad, torch.full((32,), 0.1 / 32))
