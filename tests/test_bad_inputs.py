@@ -545,9 +545,8 @@ def test_a_sweep_is_expanded_once_from_validate_to_the_trial_specs(tmp_path, cap
     assert len(specs) == 6 and len(sweep.expand()) == 6
     import json
 
-    config = {**specs[4]["point"], "sweep": {"name": sweep.name, "base": json.dumps(sweep.base),
-                                              "axes": list(specs[4]["point"])}}
-    label, experiment = trial_experiment(config)  # what Tune's callbacks call per trial
+    meta = {"name": sweep.name, "base": json.dumps(sweep.base), "axes": list(specs[4]["point"])}
+    label, experiment = trial_experiment(specs[4]["point"], meta)  # what Tune calls per trial
     assert count_validations["n"] == 6  # none of these validated again
     assert label == specs[4]["label"] and experiment.seed == 2 and experiment.sac.tau == 0.01
     with pytest.raises(Exception, match="frozen"):

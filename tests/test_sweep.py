@@ -148,18 +148,18 @@ def test_trial_specs_label_points_and_use_the_sweeps_mlflow_experiment():
         assert spec["experiment"]["tracking"]["experiment"] == "labels"
         assert spec["experiment"]["tracking"]["run_name"] == spec["label"]
     # A Tune trial rebuilds exactly its grid point from its config.
-    label, exp = trial_experiment({
-        "seed": 1, "lle.window": 3, "variants": {"lle.lr_z": 0.01},
-        "sweep": {"name": "labels", "base": json.dumps(sweep.base),
-                  "axes": ["seed", "lle.window", "variants"]}})
+    label, exp = trial_experiment(
+        {"seed": 1, "lle.window": 3, "variants": {"lle.lr_z": 0.01}},
+        {"name": "labels", "base": json.dumps(sweep.base),
+         "axes": ["seed", "lle.window", "variants"]})
     assert exp.seed == 1 and exp.lle.window == 3 and exp.lle.lr_z == 0.01
     assert label == "Pendulum-v1-sac_lle-s1-lle.window=3-lle.lr_z=0.01"
 
 
 def test_trial_placement_reserves_the_env_runners():
     base = {**TINY_BASE, "method": "sac", "sac": {**TINY_BASE["sac"], "num_env_runners": 2}}
-    config = {"seed": 0, "sweep": {"name": "pg", "base": json.dumps(base), "axes": ["seed"]}}
-    pgf = trial_resources(1.5, 0.5)(config)
+    meta = {"name": "pg", "base": json.dumps(base), "axes": ["seed"]}
+    pgf = trial_resources(1.5, 0.5, meta)({"seed": 0})
     assert pgf.bundles == [{"CPU": 1.5, "GPU": 0.5}, {"CPU": 1.0}, {"CPU": 1.0}]
     _, exp = point_experiment("pg", base, {"seed": 0})
     assert exp.sac.num_env_runners == 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -145,9 +146,21 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
 
     callback = status_callback(uri, sweep.name, sweep_id)
     stopper = stop_callback(stop, root, sweep_id)
+    axes = sweep_axes(sweep)
+    # The sweep's metadata reaches the trials through tune.with_parameters (the object
+    # store), not the param space: Tune's per-trial config box and params.json then hold the
+    # grid point alone (issue 11: readable boxes), and a resumed sweep rebuilds the same
+    # metadata from its record and file.
+    meta = {
+        "sweep_id": sweep_id, "name": sweep.name, "tracking_uri": uri,
+        "storage_root": root,  # where a trial looks for the driver's stop request
+        "base": json.dumps(sweep.base), "axes": [path for path, _ in axes],
+        "checkpoint_every": sweep.checkpoint.every_iterations,
+        "store_buffer": sweep.checkpoint.store_buffer,
+    }
     trainable = tune.with_resources(
-        sweep_trainable,
-        trial_resources(sweep.resources_per_trial.cpus, sweep.resources_per_trial.gpus))
+        tune.with_parameters(sweep_trainable, sweep=meta),
+        trial_resources(sweep.resources_per_trial.cpus, sweep.resources_per_trial.gpus, meta))
     if resume:
         say(f"resuming sweep {sweep_id} (Tuner.restore): finished trials are kept, the "
             "others continue from their last checkpoints")
@@ -159,25 +172,16 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
         )
         _restore_callbacks(tuner, tune_callbacks(callback, stopper))
     else:
-        axes = sweep_axes(sweep)
         # A grid_search per axis: Tune's product of them is exactly the expanded grid
         # (specs), and its progress table gets one column per axis.
         param_space = {path: tune.grid_search(values) for path, values in axes}
-        param_space["sweep"] = {
-            "sweep_id": sweep_id, "name": sweep.name, "tracking_uri": uri,
-            "storage_root": root,  # where a trial looks for the driver's stop request
-            # JSON text: one line in Tune's per-trial config printout.
-            "base": json.dumps(sweep.base), "axes": [path for path, _ in axes],
-            "checkpoint_every": sweep.checkpoint.every_iterations,
-            "store_buffer": sweep.checkpoint.store_buffer,
-        }
         tuner = tune.Tuner(
             trainable,
             param_space=param_space,
             tune_config=tune.TuneConfig(
                 max_concurrent_trials=sweep.max_concurrent_trials,
-                trial_name_creator=trial_name,
-                trial_dirname_creator=trial_dirname,
+                trial_name_creator=functools.partial(trial_name, sweep=meta),
+                trial_dirname_creator=functools.partial(trial_dirname, sweep=meta),
             ),
             run_config=tune.RunConfig(
                 name=sweep_id,
@@ -199,7 +203,7 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
     trials = []
     for result in grid:
         metrics = result.metrics or {}
-        label = trial_experiment(result.config)[0] if result.config else None
+        label = trial_experiment(result.config, meta)[0] if result.config else None
         trial_id = metrics.get("trial_id")
         status = callback.statuses.get(trial_id) or ("ERROR" if result.error else "TERMINATED")
         trials.append({

@@ -78,10 +78,11 @@ def specs_digest(specs: list[dict[str, Any]]) -> str:
     return hashlib.sha256(json.dumps(specs, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def trial_experiment(config: dict[str, Any]) -> tuple[str, Experiment]:
-    """A Tune trial's experiment and label, from its config: the grid point (one key per
-    axis, so Tune's progress table has a column per axis) on the sweep's base."""
-    sweep = config["sweep"]
+def trial_experiment(config: dict[str, Any], sweep: dict[str, Any]) -> tuple[str, Experiment]:
+    """A Tune trial's experiment and label: its config is the grid point (one key per axis,
+    so Tune's progress table has a column per axis and its per-trial config box stays two
+    readable rows); ``sweep`` is the sweep's metadata (name, base as JSON, axes), passed to
+    the trials with ``tune.with_parameters`` rather than in the config."""
     point = {path: config[path] for path in sweep["axes"]}
     known = _VALIDATED.get(_trial_key(sweep["name"], sweep["base"], point))
     if known is not None:  # the driver: validated when the sweep was loaded
@@ -89,7 +90,8 @@ def trial_experiment(config: dict[str, Any]) -> tuple[str, Experiment]:
     return point_experiment(sweep["name"], json.loads(sweep["base"]), point)
 
 
-def trial_resources(cpus: float, gpus: float) -> Callable[[dict[str, Any]], Any]:
+def trial_resources(cpus: float, gpus: float,
+                    sweep: dict[str, Any]) -> Callable[[dict[str, Any]], Any]:
     """A trial's placement group: the trial process (cpus, gpus) plus one 1-CPU bundle per
     remote env runner (RLlib's env runners ask for ``num_cpus_per_env_runner=1``; Tune's
     placement group captures them)."""
@@ -100,16 +102,16 @@ def trial_resources(cpus: float, gpus: float) -> Callable[[dict[str, Any]], Any]
         head = {"CPU": cpus}
         if gpus:
             head["GPU"] = gpus
-        runners = trial_experiment(config)[1].sac.num_env_runners
+        runners = trial_experiment(config, sweep)[1].sac.num_env_runners
         return PlacementGroupFactory([head] + [{"CPU": 1.0}] * runners)
 
     return resources
 
 
-def trial_name(trial: Any) -> str:
-    return trial_experiment(trial.config)[0]
+def trial_name(trial: Any, sweep: dict[str, Any]) -> str:
+    return trial_experiment(trial.config, sweep)[0]
 
 
-def trial_dirname(trial: Any) -> str:
-    label = re.sub(r"[^A-Za-z0-9_.=-]", "_", trial_name(trial))
+def trial_dirname(trial: Any, sweep: dict[str, Any]) -> str:
+    label = re.sub(r"[^A-Za-z0-9_.=-]", "_", trial_name(trial, sweep))
     return f"{label[:100]}_{trial.trial_id}"

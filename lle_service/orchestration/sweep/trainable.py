@@ -151,9 +151,10 @@ def _wait_to_be_stopped() -> None:
     raise RuntimeError("the sweep's driver asked this trial to stop but never stopped it")
 
 
-def sweep_trainable(config: dict[str, Any]) -> None:
-    """One trial: train the grid point of ``config``, restoring from the trial's
-    Tune checkpoint if there is one, and report results and checkpoints to Tune."""
+def sweep_trainable(config: dict[str, Any], sweep: dict[str, Any]) -> None:
+    """One trial: train the grid point ``config`` of the sweep ``sweep`` (its metadata, built by
+    ``driver._run``), restoring from the trial's Tune checkpoint if there is one, and
+    report results and checkpoints to Tune."""
     import torch
     from ray import tune
 
@@ -165,8 +166,8 @@ def sweep_trainable(config: dict[str, Any]) -> None:
 
     quiet_trial_logs()
     overhead = Overhead()
-    meta = config["sweep"]
-    _label, experiment = trial_experiment(config)
+    meta = sweep
+    _label, experiment = trial_experiment(config, meta)
     trial_id = tune.get_context().get_trial_id()
     torch.set_num_threads(experiment.sac.torch_threads)
     seed_everything(experiment.seed)
