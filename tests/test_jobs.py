@@ -18,6 +18,7 @@ from lle_service.orchestration.jobs import (
     pinned_requirements,
     runtime_env,
     stage_working_dir,
+    storage_warning,
     sweep_entrypoint,
 )
 
@@ -213,3 +214,15 @@ def test_plain_ray_job_submit_runs_lle_service_sweep(ray_head_cluster, mlflow_se
     runs = client.search_runs([client.get_experiment_by_name("test-plain-job").experiment_id])
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
     assert runs[0].data.tags["seed"] == "3" and runs[0].data.tags["sweep_id"]
+
+
+def test_submit_warns_when_the_storage_is_the_head_nodes_own_folder():
+    from lle_service.orchestration.commands import DEFAULT_JOB_STORAGE as cli_default
+
+    from lle_service.orchestration.jobs import DEFAULT_JOB_STORAGE
+
+    assert cli_default == DEFAULT_JOB_STORAGE  # the flag's default is the one warned about
+    warning = storage_warning(cli_default)
+    assert warning is not None and "--storage" in warning and "s3://" in warning
+    assert storage_warning("s3://bucket/ray_results") is None
+    assert storage_warning("/mnt/shared/ray_results") is None

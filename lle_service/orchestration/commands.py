@@ -203,6 +203,9 @@ def run_submit(args: argparse.Namespace) -> int:
         print("warning: no tracking URI (--tracking-uri, base.tracking.uri or "
               "$MLFLOW_TRACKING_URI): the runs go to a SQLite file in the job's working "
               "directory on the head node", file=sys.stderr)
+    storage_warning = jobs.storage_warning(args.storage)
+    if storage_warning:
+        print(f"warning: {storage_warning}", file=sys.stderr)
     # Chosen here, so `lle-service status` finds the job's MLflow runs by its sweep id.
     sweep_id = None if args.resume else new_sweep_id(config.name)
     metadata = {"lle_service.sweep": config.name}

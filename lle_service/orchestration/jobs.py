@@ -41,6 +41,16 @@ _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
 TERMINAL = ("SUCCEEDED", "FAILED", "STOPPED")
 
 
+def storage_warning(storage: str) -> str | None:
+    """What to tell a user whose sweep storage only the head node sees (the default): trials
+    on worker nodes could neither write their checkpoints there nor be restored from them."""
+    if storage == DEFAULT_JOB_STORAGE:
+        return (f"--storage defaults to {DEFAULT_JOB_STORAGE} on the head node, which worker "
+                "nodes cannot see; on a multi-node cluster pass a shared path or "
+                "s3://BUCKET/PREFIX")
+    return None
+
+
 def project_root() -> Path:
     """The folder holding lle_service/ (this file is lle_service/orchestration/jobs.py)."""
     return Path(__file__).resolve().parents[2]
