@@ -116,7 +116,7 @@ def private_head():
                             start_new_session=True)
     address_file = tmp / "ray" / "ray_current_cluster"
     try:
-        deadline = time.monotonic() + 180
+        deadline = time.monotonic() + 420  # a loaded 2-core machine
         while not address_file.exists():
             assert proc.poll() is None and time.monotonic() < deadline, (
                 (tmp / "head.log").read_text()[-3000:])
@@ -201,3 +201,24 @@ def test_no_token_no_request(command, tmp_path, monkeypatch, capsys):
             server.accept()
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no Ray auth token" in err[0], err
+
+
+def test_a_token_file_others_can_read_is_named(tmp_path, monkeypatch, capsys):
+    """`ray get-auth-token --generate` writes ~/.ray/auth_token with mode 0644: whoever can
+    read it can run jobs on the cluster, so reading it warns (once, naming the fix)."""
+    from lle_service.orchestration.jobs import find_auth_token
+
+    monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
+    monkeypatch.delenv("RAY_AUTH_TOKEN_PATH", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    token = tmp_path / ".ray" / "auth_token"
+    token.parent.mkdir()
+    token.write_text("ab" * 32 + "\n")
+    token.chmod(0o644)
+    assert find_auth_token() == "ab" * 32
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mode 0644" in err[0] and f"chmod 600 {token}" in err[0], err
+    assert "ab" * 32 not in err[0]
+    token.chmod(0o600)
+    assert find_auth_token() == "ab" * 32
+    assert capsys.readouterr().err == ""
