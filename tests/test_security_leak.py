@@ -256,9 +256,9 @@ def _leak_test(auth_mlflow, head, token, public, secret_uri, work, tmp_path, ray
 
     # Everything really went to the server: the runs, their artifacts, the report run.
     runs = {e: client.search_runs([client.get_experiment_by_name(e).experiment_id])
-            for e in ("leak-train", "leak-sweep")}
-    assert {r.info.status for r in runs["leak-train"]} == {"FINISHED"}
-    assert len(runs["leak-train"]) == 2  # the training run and the report run
+            for e in ("leak-train", "leak-train-reports", "leak-sweep")}
+    assert [r.info.status for r in runs["leak-train"]] == ["FINISHED"]  # the training run
+    assert [r.info.status for r in runs["leak-train-reports"]] == ["FINISHED"]  # the report
     sweep_runs = [r for r in runs["leak-sweep"] if r.info.run_id != orphan]
     assert len(sweep_runs) == 2 and {r.info.status for r in sweep_runs} == {"FINISHED"}
     assert len({r.data.tags["sweep_id"] for r in sweep_runs}) == 2  # local sweep + the job's
