@@ -74,6 +74,26 @@ class SACLLERLModule(SACBackboneRLModule):
             return self.target_encoder(obs)
         return self.target_fusion(self.fused_input(obs, self.target_encoder))
 
+    def update_features(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """f(s) and z_lle from ONE forward of the LLE encoder (issue 13): f(s) reads it
+        detached, the L_rec term of the same update reads it with gradients. Joint: the one
+        encoder is shared with SAC, so there is no separate branch (None)."""
+        if self.joint:
+            return self.encoder(obs), None
+        z_rew, z_lle = self.encoder(obs), self.lle_encoder(obs)
+        return self.fusion(torch.cat([z_rew, z_lle.detach()], dim=-1)), z_lle
+
+    @torch.no_grad()
+    def next_features(self, next_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """f(s') and f'(s') with one forward of the LLE encoder (the targets use the online
+        LLE encoder, docs/design.md §4)."""
+        if self.joint:
+            return self.encoder(next_obs), self.target_encoder(next_obs)
+        z_lle = self.lle_encoder(next_obs)
+        z_rew, z_target = self.encoder(next_obs), self.target_encoder(next_obs)
+        return (self.fusion(torch.cat([z_rew, z_lle], dim=-1)),
+                self.target_fusion(torch.cat([z_target, z_lle], dim=-1)))
+
     def lle_parameters(self) -> list[nn.Parameter]:
         """What the LLE optimizer trains: the LLE encoder (the shared one if joint) and A."""
         encoder = self.encoder if self.joint else self.lle_encoder
