@@ -534,6 +534,9 @@ class RunTracker:
         self.experiment_id = run.info.experiment_id
         self._last_beat = self._last_iteration = time.time()
         self._period = 0.0
+        # Before any tag: set_tags flushes the queue first (metrics stay ordered before tags).
+        self.queue = MetricQueue(self.client, self.run_id, budget_s=retry_budget_s,
+                                 max_rows=max_queued_rows)
         self.set_tags({HEARTBEAT_TAG: f"{self._last_beat:.0f}",
                        PROCESS_TAG: json.dumps(process_identity(role))})
         if run.info.status != "RUNNING":
@@ -543,8 +546,6 @@ class RunTracker:
             previous = run.data.tags.get(TAG_RESTORED_WITH)
             self.client.set_tag(run_id, TAG_RESTORED_WITH,
                                 f"{previous}; {changed}"[:5000] if previous else changed)
-        self.queue = MetricQueue(self.client, self.run_id, budget_s=retry_budget_s,
-                                 max_rows=max_queued_rows)
         return self
 
     def heartbeat(self) -> None:

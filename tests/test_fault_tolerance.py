@@ -145,7 +145,12 @@ def test_restore_gets_module_optimizers_counters_and_buffer_only_if_stored(
     learner = leaves(algo.learner_group.get_state()["learner"])
     learner.pop("rl_module", None)
     learner = {k: v for k, v in learner.items() if not k.startswith("rl_module/")}
-    algo_counters = {k: algo.get_state()[k] for k in ("num_sac_updates", "lle_updated_at")}
+    # The LLE schedule's position exists (and is checkpointed) only for methods with LLE.
+    counter_keys = ("num_sac_updates", "lle_updated_at") if method == "sac_lle" else (
+        "num_sac_updates",)
+    algo_state = algo.get_state()
+    assert ("lle_updated_at" in algo_state) == (method == "sac_lle")
+    algo_counters = {k: algo_state[k] for k in counter_keys}
     algo.save_to_path(str(tmp_path / "ckpt"))
     algo.stop()
 
