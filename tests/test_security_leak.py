@@ -216,8 +216,9 @@ def _leak_test(auth_mlflow, head, token, public, secret_uri, work, tmp_path, ray
     # ~/.mlflow/credentials on the head (MLflow's client reads it).
     creds = Path(head["head_env"]["HOME"]) / ".mlflow" / "credentials"
     creds.parent.mkdir(exist_ok=True)
+    # MLflow reads this INI file with configparser's interpolation: a '%' is written '%%'.
     creds.write_text(f"[mlflow]\nmlflow_tracking_username = {USER}\n"
-                     f"mlflow_tracking_password = {PASSWORD}\n")
+                     f"mlflow_tracking_password = {PASSWORD.replace('%', '%%')}\n")
     creds.chmod(0o600)
     job = f"lle-leak-{uuid.uuid4().hex[:8]}"
     try:
