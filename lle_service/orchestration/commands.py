@@ -14,9 +14,9 @@ import tempfile
 from pathlib import Path
 
 from lle_service.cli import print_config_errors
+from lle_service.orchestration.jobs import DEFAULT_JOB_STORAGE
 from lle_service.orchestration.sweep.storage import DEFAULT_STORAGE
 
-DEFAULT_JOB_STORAGE = "~/ray_results"  # a job's working_dir is temporary; this is not
 
 
 # ---- train ------------------------------------------------------------------------------
