@@ -233,8 +233,10 @@ def _pids_marked(mark: str) -> list[int]:
 class RayNode:
     """One `ray start --block` node (its own process group, HOME, TMPDIR, temp dir)."""
 
-    def __init__(self, name: str, proc: subprocess.Popen, mark: str, log: Path, dirs: list[str]):
+    def __init__(self, name: str, proc: subprocess.Popen, mark: str, log: Path, dirs: list[str],
+                 home: Path):
         self.name, self.proc, self.mark, self.log, self.dirs = name, proc, mark, log, dirs
+        self.home = home
         self.node_id: str | None = None
 
     def kill(self) -> None:
@@ -350,7 +352,7 @@ class RayCluster:
             proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
                                     cwd=home, start_new_session=True)
         dirs = [temp_dir, tmp] + ([] if name == "head" else [str(home)])
-        return RayNode(name, proc, mark, log, dirs)
+        return RayNode(name, proc, mark, log, dirs, home)
 
     def _wait_alive(self, node: RayNode, is_head: bool, timeout_s: float = 180,
                     before: frozenset[str] | set[str] = frozenset()) -> bool:
@@ -444,7 +446,9 @@ def ray_cluster(tmp_path_factory, s3_server):
 @pytest.fixture(scope="session")
 def ray_head_cluster(ray_cluster):
     """What the job tests need of the cluster: the job server's address, the token, the
-    head's environment and log."""
+    head's environment and log, and every node's HOME (the head runs job drivers, the
+    workers run trials: what a user configures "on the cluster" goes to all of them)."""
     return {"address": ray_cluster.address, "token": ray_cluster.token,
             "head_env": {**ray_cluster.base_env, "HOME": str(ray_cluster.head_home)},
-            "log": ray_cluster.head.log}
+            "log": ray_cluster.head.log,
+            "homes": [ray_cluster.head_home, *(w.home for w in ray_cluster.workers)]}

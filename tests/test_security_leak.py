@@ -212,14 +212,16 @@ def _leak_test(auth_mlflow, head, token, public, secret_uri, work, tmp_path, ray
         assert len(res.stderr.strip().splitlines()) == 1
     assert {j.submission_id for j in jobs.list_jobs()} == before
 
-    # Credentials configured on the cluster, as a user would: the Ray user's
-    # ~/.mlflow/credentials on the head (MLflow's client reads it).
-    creds = Path(head["head_env"]["HOME"]) / ".mlflow" / "credentials"
-    creds.parent.mkdir(exist_ok=True)
-    # MLflow reads this INI file with configparser's interpolation: a '%' is written '%%'.
-    creds.write_text(f"[mlflow]\nmlflow_tracking_username = {USER}\n"
-                     f"mlflow_tracking_password = {PASSWORD.replace('%', '%%')}\n")
-    creds.chmod(0o600)
+    # Credentials configured on the cluster, as a user would: ~/.mlflow/credentials of the
+    # Ray user on every node (MLflow's client reads it): the head runs the job's driver, the
+    # worker nodes run its trials.
+    creds = [Path(home) / ".mlflow" / "credentials" for home in head["homes"]]
+    for file in creds:
+        file.parent.mkdir(exist_ok=True)
+        # MLflow reads this INI file with configparser's interpolation: '%' is written '%%'.
+        file.write_text(f"[mlflow]\nmlflow_tracking_username = {USER}\n"
+                        f"mlflow_tracking_password = {PASSWORD.replace('%', '%%')}\n")
+        file.chmod(0o600)
     job = f"lle-leak-{uuid.uuid4().hex[:8]}"
     try:
         res = run("submit", submit + ["--tracking-uri", public, "--submission-id", job],
@@ -232,7 +234,12 @@ def _leak_test(auth_mlflow, head, token, public, secret_uri, work, tmp_path, ray
         assert str(info.status.value) == "SUCCEEDED", jobs.get_job_logs(job)[-5000:]
         consoles["job logs"] = jobs.get_job_logs(job)
     finally:
-        creds.unlink()
+        for file in creds:
+            file.unlink(missing_ok=True)
+        try:  # a failed assertion above must not leave the job running on the shared cluster
+            jobs.stop_job(job)
+        except Exception:  # noqa: BLE001 - the job was never submitted, or has ended
+            pass
 
     # status: the job's MLflow runs looked at with the password in --tracking-uri. A run
     # of the job's sweep left RUNNING (a trial whose process died) is marked FAILED.

@@ -140,7 +140,8 @@ def test_report_into_an_existing_folder(mlflow_server, tmp_path, capsys):
         run_id = client.create_run(exp_id, run_name=f"s{seed}", tags={
             "env": "EnvA", "method": "sac", "seed": str(seed)}).info.run_id
         client.log_batch(run_id, metrics=[
-            Metric("train/episode_return_mean", float(s + seed), 1_700_000_000_000 + s, s)
+            Metric(key, float(s + seed), 1_700_000_000_000 + s, s)
+            for key in ("train/episode_return_mean", "eval/episode_return_mean")
             for s in range(100, 1001, 100)])
         client.set_terminated(run_id, status="FINISHED")
     args = ["report", "--experiment", "outdir-report", "--tracking-uri", mlflow_server,
@@ -160,7 +161,10 @@ def test_report_into_an_existing_folder(mlflow_server, tmp_path, capsys):
     assert main([*args, "--out", str(out)]) == 0
     assert tree(out)["my_notes.md"] == "keep" and set(tree(out)) == first | {"my_notes.md"}
     assert f"wrote {out / 'index.html'}" in capsys.readouterr().out
-    # The report run holds the report's files only, not the user's.
-    report_run = client.search_runs([exp_id], "tags.`lle_service.report` = '1'")[0]
+    # The report run (in the experiment's `-reports` sibling) holds the report's files only,
+    # not the user's.
+    reports = client.get_experiment_by_name("outdir-report-reports")
+    report_run = client.search_runs([reports.experiment_id],
+                                    "tags.`lle_service.report` = '1'")[0]
     logged = {a.path for a in client.list_artifacts(report_run.info.run_id, "report")}
     assert "report/index.html" in logged and "report/my_notes.md" not in logged
