@@ -192,6 +192,7 @@ def _leak_test(auth_mlflow, head, token, public, secret_uri, work, tmp_path, ray
                                        "tracking": {**TINY["tracking"], "uri": secret_uri}}))
     res = run("train-file", ["train", str(in_file)], expect=2)
     assert "tracking.uri" in res.stderr and "MLFLOW_TRACKING_USERNAME" in res.stderr
+    in_file.unlink()  # the test's own input: the scan below covers what the commands wrote
 
     # sweep: the password in MLFLOW_TRACKING_URI; the trial gets it from the environment.
     sweep = work / "sweep.yaml"

@@ -87,7 +87,13 @@ class Command:
         return psutil.Process(self.proc.pid).children(recursive=True)
 
     def finish(self, timeout_s: float = 300) -> int:
-        code = self.proc.wait(timeout=timeout_s)
+        try:
+            code = self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)  # its session: no Ray left behind
+            self.proc.wait(timeout=60)
+            raise AssertionError(f"still running {timeout_s} s after the signal:\n"
+                                 f"{self.output()}") from None
         for thread in self._threads:
             thread.join(timeout=10)
         return code
