@@ -10,6 +10,7 @@ import pytest
 import torch
 from ray.rllib.core import DEFAULT_MODULE_ID
 
+from conftest import PENDULUM_BACKBONE
 from lle_service.config import Experiment
 from rllib_models.lle_connector import LLE_NEIGHBOUR_MASK, LLE_NEIGHBOUR_OBS, episode_neighbours
 
@@ -17,8 +18,6 @@ pytestmark = pytest.mark.integration
 
 #: The quick-start sweep's CPU-sized backbone (tune_configs/quickstart_sweep.yaml); every
 #: LLE setting other than the token size is the schema's default.
-BACKBONE = {"feature_dim": 32, "encoder_hidden": [64], "actor_hidden": [64, 64],
-            "critic_hidden": [64, 64]}
 
 
 def pendulum_sac_lle(seed: int, steps: int, **overrides) -> Experiment:
@@ -26,7 +25,7 @@ def pendulum_sac_lle(seed: int, steps: int, **overrides) -> Experiment:
         "env": "Pendulum-v1", "method": "sac_lle", "seed": seed,
         "protocol": {"preset": "default", "learning_starts": 1000, "batch_size": 128,
                      "lle_batch_size": 256},
-        "sac": BACKBONE,
+        "sac": PENDULUM_BACKBONE,
         "lle": {"token_size": 8},
         "stop": {"env_steps": steps},
         "eval": {"interval_env_steps": 0, "episodes": 10},

@@ -12,6 +12,7 @@ import pytest
 import yaml
 from mlflow.tracking import MlflowClient
 
+from conftest import PENDULUM_BACKBONE
 from lle_service.config import Experiment
 from lle_service.orchestration.training import train
 
@@ -122,12 +123,18 @@ def test_cli_train_quickstart_defaults_to_sqlite_in_cwd(in_tmp_cwd):
 
 
 def test_sac_learns_pendulum(ray_local, in_tmp_cwd):
-    """SAC on the shared backbone solves Pendulum-v1: deterministic-policy return above
-    -400 after 6,000 env steps (1,000 random warm-up). Measured on this machine: eval
-    return -154 at 4,000 steps and -148 at 7,000 (tune_configs/quickstart.yaml, seed 0)."""
+    """SAC on the shared backbone solves Pendulum-v1: deterministic-policy return over 10
+    episodes above -400 after 6,000 env steps (1,000 random warm-up), on the small backbone
+    SAC-LLE's learning test uses (`PENDULUM_BACKBONE`; the default d = 128 one costs
+    3x the time for the same question). Measured curve, this configuration with eval every
+    1,000 steps: seed 0 -1159, -1656, -824, -156, -149, -147, -146, -146 at 1,000 ... 8,000
+    steps; seed 1 -1210, -1660, -722, -181, -173, -170, -167, -165: solved (about -150; the
+    random policy is about -1200) from 4,000 steps on, so -400 at 6,000 leaves a margin of
+    over 200 on a curve that moved by under 20 over the last 4,000 steps."""
     exp = Experiment.model_validate({
         "env": "Pendulum-v1", "method": "sac", "seed": 0,
-        "protocol": {"preset": "default", "learning_starts": 1000},
+        "protocol": {"preset": "default", "learning_starts": 1000, "batch_size": 128},
+        "sac": PENDULUM_BACKBONE,
         "stop": {"env_steps": 6000},
         "eval": {"interval_env_steps": 0, "episodes": 10},
         "tracking": {"enabled": False},
