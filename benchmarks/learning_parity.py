@@ -73,10 +73,12 @@ def run_ours(seed: int, args) -> dict[int, float]:
             mean, _ = module.policy(module.features(obs))
             return low + (torch.tanh(mean) + 1.0) * 0.5 * (high - low)
 
-        algo.train()  # the random warm-up: learning_starts env steps
-        scores = {}
-        for checkpoint in checkpoints(args):  # one iteration = `every` env steps
-            steps = algo.train()[ENV_RUNNER_RESULTS][NUM_ENV_STEPS_SAMPLED_LIFETIME]
+        # An iteration is `every` env steps, and the first also holds the random warm-up
+        # (learning_starts + every env steps): train until each checkpoint is reached.
+        scores, steps = {}, 0
+        for checkpoint in checkpoints(args):
+            while steps < checkpoint:
+                steps = algo.train()[ENV_RUNNER_RESULTS][NUM_ENV_STEPS_SAMPLED_LIFETIME]
             assert steps == checkpoint, (steps, checkpoint)
             scores[checkpoint] = evaluate(policy, args.episodes)
         return scores

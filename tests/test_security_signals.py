@@ -46,8 +46,10 @@ class Command:
 
     def __init__(self, argv: list[str], cwd: Path, *, ignore_sigint: bool = False):
         def preexec() -> None:
-            if ignore_sigint:  # what `nohup` / a non-interactive shell's `cmd &` do
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
+            # SIG_IGN is what a non-interactive shell's `cmd &` gives a command; otherwise
+            # the default, whatever pytest itself inherited (a suite started with `&` has
+            # SIGINT ignored, and the command would rightly keep ignoring it).
+            signal.signal(signal.SIGINT, signal.SIG_IGN if ignore_sigint else signal.SIG_DFL)
 
         env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS",
                                                                 "MLFLOW_TRACKING_URI")}
