@@ -47,7 +47,7 @@ def main() -> None:
     from mlflow.tracking import MlflowClient
 
     from lle_service.checkpoints import build_module, load_checkpoint
-    from lle_service.report.checkpoints import ROLLOUT_SEED, embedding
+    from lle_service.report.checkpoints import MAX_NEIGHBOURS, ROLLOUT_SEED, embedding
     from lle_service.report.data import download_checkpoint, has_checkpoint
     from lle_service.rollout import rollout
     from rllib_models.lle import local_reconstruction_error
@@ -72,7 +72,7 @@ def main() -> None:
             z_untrained = embedding(fresh, method, obs)
             z_shuffled = z_trained[torch.randperm(len(obs), generator=torch.Generator()
                                                   .manual_seed(int(seed)))]
-            k = min(10, z_trained.shape[1])
+            k = min(MAX_NEIGHBOURS, z_trained.shape[1])  # the report's k
 
             def median(z: torch.Tensor) -> float:
                 return float(local_reconstruction_error(obs, z, k=k, normalize=True)

@@ -196,8 +196,9 @@ def mlflow_s3_server(tmp_path_factory, s3_server):
     server.stop()
 
 
-#: The small backbone of the Pendulum learning tests (SAC's and SAC-LLE's): solves
-#: Pendulum-v1 in 4,000 env steps at a third of the default d = 128 backbone's time.
+#: The small backbone of the Pendulum learning tests (SAC's and SAC-LLE's), the quick-start
+#: sweep's CPU-sized one (tune_configs/quickstart_sweep.yaml): solves Pendulum-v1 in 4,000
+#: env steps at a third of the default d = 128 backbone's time.
 PENDULUM_BACKBONE = {"feature_dim": 32, "encoder_hidden": [64], "actor_hidden": [64, 64],
                      "critic_hidden": [64, 64]}
 

@@ -16,11 +16,10 @@ from rllib_models.lle_connector import LLE_NEIGHBOUR_MASK, LLE_NEIGHBOUR_OBS, ep
 
 pytestmark = pytest.mark.integration
 
-#: The quick-start sweep's CPU-sized backbone (tune_configs/quickstart_sweep.yaml); every
-#: LLE setting other than the token size is the schema's default.
-
 
 def pendulum_sac_lle(seed: int, steps: int, **overrides) -> Experiment:
+    """SAC-LLE on Pendulum-v1 with the small backbone; every LLE setting other than the
+    token size is the schema's default."""
     data = {
         "env": "Pendulum-v1", "method": "sac_lle", "seed": seed,
         "protocol": {"preset": "default", "learning_starts": 1000, "batch_size": 128,
