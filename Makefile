@@ -5,6 +5,9 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# pytest-xdist workers for the tests (tests/conftest.py hands them whole modules, the slowest
+# first; the multi-node cluster's modules go to one worker). Sized for 2 cores.
+TEST_WORKERS ?= 2
 
 .PHONY: setup quickstart test test-fast lock clean
 
@@ -20,10 +23,10 @@ quickstart: setup
 	$(BIN)/lle-service sweep tune_configs/quickstart_sweep.yaml
 
 test: setup
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS)
 
 test-fast: setup
-	$(BIN)/python -m pytest -m "not integration"
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) -m "not integration"
 
 lock: setup
 	{ head -3 requirements.lock; $(BIN)/pip freeze --exclude-editable | sed 's/+cpu$$//' | grep -v '^lle-service'; } > requirements.lock.new

@@ -18,6 +18,52 @@ import pytest
 
 os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
 
+# `make test` runs the suite on two pytest-xdist workers, one test module at a time each
+# (module fixtures are built once), the longest modules first. The multi-node cluster (a
+# session fixture: three raylets) must start once, so the modules that use it form one unit
+# of work. xdist's own `--dist loadgroup` cannot do this here: it marks a group by editing
+# the node id, which pytest 9.2's structured node ids ignore (pytest-xdist issue #1386).
+CLUSTER_FIXTURES = frozenset({"ray_cluster", "ray_head_cluster"})
+CLUSTER_MODULES = ("tests/test_cluster.py", "tests/test_jobs.py", "tests/test_security_leak.py")
+#: Started first, in this order (measured: the slowest modules of a full run); the rest
+#: follow in collection order and fill the gaps.
+SLOWEST_FIRST = (CLUSTER_MODULES[0], "tests/test_security_signals.py",
+                 "tests/test_fault_tolerance.py", "tests/test_training.py",
+                 "tests/test_lle_learning.py", "tests/test_report.py",
+                 "tests/test_update_levers.py", "tests/test_cluster_mlflow_queue.py",
+                 "tests/test_sweep.py", "tests/test_security_network.py")
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest sets up the test's fixtures
+def pytest_runtest_setup(item):
+    """A test of the cluster outside CLUSTER_MODULES would start a second cluster on the
+    other worker: it fails, saying so, before any fixture starts."""
+    module = item.nodeid.split("::", 1)[0]
+    if CLUSTER_FIXTURES & set(item.fixturenames) and module not in CLUSTER_MODULES:
+        pytest.fail(f"{item.nodeid} uses the multi-node cluster: add {module} to "
+                    "CLUSTER_MODULES in tests/conftest.py", pytrace=False)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    from xdist.scheduler import LoadScopeScheduling
+
+    class ModuleScheduling(LoadScopeScheduling):
+        """A unit of work is a test module (the cluster's modules: one unit); a worker
+        with at most two tests left gets the next unit, the slowest first."""
+
+        def _split_scope(self, nodeid: str) -> str:
+            module = nodeid.split("::", 1)[0]
+            return CLUSTER_MODULES[0] if module in CLUSTER_MODULES else module
+
+        def _assign_work_unit(self, node) -> None:
+            rank = {module: i for i, module in enumerate(SLOWEST_FIRST)}
+            first = min(self.workqueue, key=lambda scope: rank.get(scope, len(rank)))
+            self.workqueue.move_to_end(first, last=False)
+            super()._assign_work_unit(node)
+
+    return ModuleScheduling(config, log)
+
 
 @pytest.fixture(scope="session")
 def ray_local():
@@ -260,13 +306,13 @@ class RayNode:
         while _pids_marked(self.mark) and time.monotonic() < deadline:
             time.sleep(0.2)
 
-    def stop(self) -> None:
-        """SIGTERM to `ray start --block` (it stops what it started), then SIGKILL what is
-        left of the node's group and of its marked processes."""
+    def stop(self, grace_s: float = 60) -> None:
+        """SIGTERM to `ray start --block` (it stops what it started), then, after
+        ``grace_s``, SIGKILL what is left of the node's group and of its marked processes."""
         import shutil
         import signal
 
-        _stop_group(self.proc, timeout_s=60)
+        _stop_group(self.proc, timeout_s=grace_s)
         for pid in _pids_marked(self.mark):
             try:
                 os.kill(pid, signal.SIGKILL)
@@ -429,11 +475,14 @@ class RayCluster:
         node.stop()  # its folders
 
     def stop(self) -> None:
+        """Every node at once, 5 s of grace each: the head's `ray start --block` waits ~30 s
+        for its GCS and autoscaler monitor to give up on the stopped raylets (measured:
+        34 s of the suite's teardown); nothing is left to save by then."""
         import shutil
+        from concurrent.futures import ThreadPoolExecutor
 
-        for node in self.workers:
-            node.stop()
-        self.head.stop()
+        with ThreadPoolExecutor(len(self.workers) + 1) as pool:
+            list(pool.map(lambda node: node.stop(grace_s=5), [*self.workers, self.head]))
         shutil.rmtree(self.head_home, ignore_errors=True)
 
 

@@ -39,6 +39,9 @@ TINY = {
 
 
 PLUGINS = Path(__file__).resolve().parent / "plugins"
+#: Env steps of the fault sweeps' trials: faults strike at 300-400 steps, after two
+#: checkpoints, and the restored trial trains on from one of them.
+TOTAL_STEPS = 600
 
 
 def client_env(tmp_path: Path, token: str) -> dict[str, str]:
@@ -119,13 +122,13 @@ def faulty_sweep(ray_cluster, mlflow_s3_server, s3_server, tmp_path_factory):
     sweep = tmp / "cluster.yaml"
     sweep.write_text(yaml.safe_dump({
         "name": name,
-        "base": {**TINY, "stop": {"env_steps": 800}},
+        "base": {**TINY, "stop": {"env_steps": TOTAL_STEPS}},
         "grid": {"env": [
             # dies halfway through writing its 2nd checkpoint (300 env steps; the first
             # iteration covers the 200 warm-up steps)
             {"name": "ProbePendulum-v1",
              "options": {"pid_file": str(write_kill), "kill_in_checkpoint": 2}},
-            # SIGKILLed by this fixture once MLflow shows 400 env steps (paced: >= 24 s)
+            # SIGKILLed by this fixture once MLflow shows 400 env steps (paced: >= 18 s)
             {"name": "ProbePendulum-v1",
              "options": {"pid_file": str(sigkill), "step_sleep_s": 0.03}},
         ]},
@@ -231,7 +234,7 @@ def assert_restored_once_without_gaps_or_duplicates(client, run, total: int) -> 
 def test_sigkilled_trial_process_restarts_from_its_checkpoint_in_the_same_run(faulty_sweep):
     run = faulty_sweep["sigkill"]
     restored_at = assert_restored_once_without_gaps_or_duplicates(
-        faulty_sweep["client"], run, 800)
+        faulty_sweep["client"], run, TOTAL_STEPS)
     assert restored_at >= 200  # a checkpoint, not from scratch
     attempts = list(dict.fromkeys(pids(faulty_sweep["sigkill_pids"])))  # env builds -> pids
     assert len(attempts) == 2, attempts
@@ -251,7 +254,7 @@ def test_kill_during_a_checkpoint_write_restores_the_previous_checkpoint(faulty_
     assert 0 < written < total  # the process died with the checkpoint half written
     # The restore used checkpoint_000000 (200 env steps), the last complete one.
     restored_at = assert_restored_once_without_gaps_or_duplicates(
-        faulty_sweep["client"], run, 800)
+        faulty_sweep["client"], run, TOTAL_STEPS)
     assert restored_at == 200
     assert len(set(pids(faulty_sweep["write_kill_pids"]))) == 2  # the killed one, the retry
 
@@ -339,7 +342,7 @@ def test_worker_node_killed_mid_trial_resumes_on_another_node(ray_cluster, mlflo
         "name": name,
         "base": {**TINY, "env": {"name": "ProbePendulum-v1",
                                  "options": {"step_sleep_s": 0.03}},
-                 "stop": {"env_steps": 800}},
+                 "stop": {"env_steps": TOTAL_STEPS}},
         "checkpoint": {"every_iterations": 1},
         "max_failures": 1,
     }))
@@ -374,5 +377,5 @@ def test_worker_node_killed_mid_trial_resumes_on_another_node(ray_cluster, mlflo
     history = run.data.tags["ray.node_history"].split(",")
     assert history[0] == node_id and len(history) == 2 and history[1] != node_id
     assert history[1] in survivors
-    restored_at = assert_restored_once_without_gaps_or_duplicates(client, run, 800)
+    restored_at = assert_restored_once_without_gaps_or_duplicates(client, run, TOTAL_STEPS)
     assert restored_at >= 200

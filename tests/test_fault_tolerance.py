@@ -284,7 +284,7 @@ def test_sweep_driver_killed_mid_run_resumes_and_finishes_every_trial_once(
     finishes the long one from its checkpoint without rerunning the short one, and a
     second `--resume` right after finds nothing to do: no trial trains, no run or metric
     row is added."""
-    total, short = 2000, 300
+    total, short = 1200, 300  # the long trial runs on for ~900 steps after the short one ends
     path = write_sweep(tmp_path / "resume.yaml", {
         "name": "test-resume",
         "base": {**TINY, "env": "Pendulum-v1", "method": "sac", "stop": {"env_steps": total}},

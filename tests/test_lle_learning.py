@@ -127,7 +127,7 @@ def test_loss_z_falls_during_lle_updates_on_a_trajectory_with_structure(ray_loca
 
 
 #: Env steps and the evaluation-return threshold of the learning test (see its docstring).
-STEPS = 6000
+STEPS = 5000
 THRESHOLD = -400.0
 
 
@@ -140,7 +140,7 @@ def test_sac_lle_learns_pendulum(ray_local, in_tmp_cwd):
     Measured curve, this configuration with eval every 1,000 steps (10 episodes), seed 0
     (the test's seed): -1117, -1554, -676, -156, -148, -147, -148, -147 at 1,000 ... 8,000
     steps, i.e. solved (about -150, the random policy is about -1200) from 4,000 steps on and
-    flat after; -400 leaves the 6,000-step score a margin of 250 on a curve that moved by
+    flat after; -400 leaves the 5,000-step score a margin of 250 on a curve that moved by
     under 10 over the last 4,000 steps. A second seed (1) was at -1233, -1737, -876 at
     1,000-3,000 steps when its run was lost to a Ray GCS timeout under machine load; the
     threshold rests on seed 0. Re-check it when the LLE solver or schedule defaults change."""

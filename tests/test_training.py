@@ -3,6 +3,7 @@ read back; and a learning test on Pendulum-v1."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -105,17 +106,20 @@ def test_failed_run_is_marked_failed(ray_local, mlflow_server, in_tmp_cwd, monke
 
 def test_cli_train_quickstart_defaults_to_sqlite_in_cwd(in_tmp_cwd):
     """The README's main job, shortened: `lle-service train` with no tracking flags
-    writes ./mlflow.db and ./mlartifacts."""
+    writes ./mlflow.db and ./mlartifacts. 1,100 env steps in iterations of 100: the file's
+    1,000 warm-up steps, then 100 updates (at its 1,000-step iterations the run would
+    go on to 2,000 steps: 1,000 updates, 25 s more)."""
     res = subprocess.run(
         [sys.executable, "-m", "lle_service.cli", "train",
          str(REPO / "tune_configs" / "quickstart.yaml"),
-         "--set", "stop.env_steps=1200", "--set", "protocol.learning_starts=1000",
+         "--set", "stop.env_steps=1100", "--set", "tracking.log_every_env_steps=100",
          "--set", "eval.interval_env_steps=0", "--set", "eval.episodes=1"],
         capture_output=True, text=True, timeout=600, cwd=in_tmp_cwd,
         env={**__import__("os").environ, "MLFLOW_TRACKING_URI": ""},
     )
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "env steps 1," in res.stdout
+    assert "env steps 1,100/1,100" in res.stdout
+    assert json.loads(res.stdout[res.stdout.index("{"):])["updates"] == 100
     assert (in_tmp_cwd / "mlflow.db").exists()
     runs = search_runs(f"sqlite:///{in_tmp_cwd / 'mlflow.db'}", "quickstart")
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
@@ -124,18 +128,18 @@ def test_cli_train_quickstart_defaults_to_sqlite_in_cwd(in_tmp_cwd):
 
 def test_sac_learns_pendulum(ray_local, in_tmp_cwd):
     """SAC on the shared backbone solves Pendulum-v1: deterministic-policy return over 10
-    episodes above -400 after 6,000 env steps (1,000 random warm-up), on the small backbone
+    episodes above -400 after 5,000 env steps (1,000 random warm-up), on the small backbone
     SAC-LLE's learning test uses (`PENDULUM_BACKBONE`; the default d = 128 one costs
     3x the time for the same question). Measured curve, this configuration with eval every
     1,000 steps: seed 0 -1159, -1656, -824, -156, -149, -147, -146, -146 at 1,000 ... 8,000
     steps; seed 1 -1210, -1660, -722, -181, -173, -170, -167, -165: solved (about -150; the
-    random policy is about -1200) from 4,000 steps on, so -400 at 6,000 leaves a margin of
-    over 200 on a curve that moved by under 20 over the last 4,000 steps."""
+    random policy is about -1200) from 4,000 steps on, so -400 at 5,000 leaves a margin of
+    over 200 on a curve that moved by under 30 over the 4,000 steps after it."""
     exp = Experiment.model_validate({
         "env": "Pendulum-v1", "method": "sac", "seed": 0,
         "protocol": {"preset": "default", "learning_starts": 1000, "batch_size": 128},
         "sac": PENDULUM_BACKBONE,
-        "stop": {"env_steps": 6000},
+        "stop": {"env_steps": 5000},
         "eval": {"interval_env_steps": 0, "episodes": 10},
         "tracking": {"enabled": False},
     })
