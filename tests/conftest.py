@@ -25,13 +25,13 @@ os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
 # the node id, which pytest 9.2's structured node ids ignore (pytest-xdist issue #1386).
 CLUSTER_FIXTURES = frozenset({"ray_cluster", "ray_head_cluster"})
 CLUSTER_MODULES = ("tests/test_cluster.py", "tests/test_jobs.py", "tests/test_security_leak.py")
-#: Started first, in this order (measured: the slowest modules of a full run); the rest
-#: follow in collection order and fill the gaps.
+#: Started first, in this order (the slowest modules of a two-worker run, 700 to 40
+#: worker-seconds); the rest follow in collection order and fill the gaps.
 SLOWEST_FIRST = (CLUSTER_MODULES[0], "tests/test_security_signals.py",
                  "tests/test_fault_tolerance.py", "tests/test_training.py",
-                 "tests/test_lle_learning.py", "tests/test_report.py",
-                 "tests/test_update_levers.py", "tests/test_cluster_mlflow_queue.py",
-                 "tests/test_sweep.py", "tests/test_security_network.py")
+                 "tests/test_lle_learning.py", "tests/test_envs.py", "tests/test_report.py",
+                 "tests/test_cluster_mlflow_queue.py", "tests/test_sweep.py",
+                 "tests/test_security_network.py")
 
 
 @pytest.hookimpl(tryfirst=True)  # before pytest sets up the test's fixtures
@@ -50,7 +50,8 @@ def pytest_xdist_make_scheduler(config, log):
 
     class ModuleScheduling(LoadScopeScheduling):
         """A unit of work is a test module (the cluster's modules: one unit); a worker
-        with at most two tests left gets the next unit, the slowest first."""
+        with at most two tests left gets the next unit, the slowest first. Overrides two
+        internal methods of xdist's LoadScopeScheduling: pytest-xdist is pinned (3.8.0)."""
 
         def _split_scope(self, nodeid: str) -> str:
             module = nodeid.split("::", 1)[0]
