@@ -34,11 +34,15 @@ SLOWEST_FIRST = (CLUSTER_MODULES[0], "tests/test_security_signals.py",
                  "tests/test_security_network.py")
 
 
+def _module(nodeid: str) -> str:
+    return nodeid.split("::", 1)[0]
+
+
 @pytest.hookimpl(tryfirst=True)  # before pytest sets up the test's fixtures
 def pytest_runtest_setup(item):
     """A test of the cluster outside CLUSTER_MODULES would start a second cluster on the
     other worker: it fails, saying so, before any fixture starts."""
-    module = item.nodeid.split("::", 1)[0]
+    module = _module(item.nodeid)
     if CLUSTER_FIXTURES & set(item.fixturenames) and module not in CLUSTER_MODULES:
         pytest.fail(f"{item.nodeid} uses the multi-node cluster: add {module} to "
                     "CLUSTER_MODULES in tests/conftest.py", pytrace=False)
@@ -48,17 +52,18 @@ def pytest_runtest_setup(item):
 def pytest_xdist_make_scheduler(config, log):
     from xdist.scheduler import LoadScopeScheduling
 
+    rank = {module: i for i, module in enumerate(SLOWEST_FIRST)}
+
     class ModuleScheduling(LoadScopeScheduling):
         """A unit of work is a test module (the cluster's modules: one unit); a worker
         with at most two tests left gets the next unit, the slowest first. Overrides two
         internal methods of xdist's LoadScopeScheduling: pytest-xdist is pinned (3.8.0)."""
 
         def _split_scope(self, nodeid: str) -> str:
-            module = nodeid.split("::", 1)[0]
+            module = _module(nodeid)
             return CLUSTER_MODULES[0] if module in CLUSTER_MODULES else module
 
         def _assign_work_unit(self, node) -> None:
-            rank = {module: i for i, module in enumerate(SLOWEST_FIRST)}
             first = min(self.workqueue, key=lambda scope: rank.get(scope, len(rank)))
             self.workqueue.move_to_end(first, last=False)
             super()._assign_work_unit(node)

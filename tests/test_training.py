@@ -134,7 +134,7 @@ def test_sac_learns_pendulum(ray_local, in_tmp_cwd):
     1,000 steps: seed 0 -1159, -1656, -824, -156, -149, -147, -146, -146 at 1,000 ... 8,000
     steps; seed 1 -1210, -1660, -722, -181, -173, -170, -167, -165: solved (about -150; the
     random policy is about -1200) from 4,000 steps on, so -400 at 5,000 leaves a margin of
-    over 200 on a curve that moved by under 30 over the 4,000 steps after it."""
+    over 200 on curves that moved by under 20 from 4,000 to 8,000 steps."""
     exp = Experiment.model_validate({
         "env": "Pendulum-v1", "method": "sac", "seed": 0,
         "protocol": {"preset": "default", "learning_starts": 1000, "batch_size": 128},
