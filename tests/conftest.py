@@ -77,7 +77,9 @@ def ray_local():
     import ray
 
     if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.ERROR)
+        # Without idle prestarted workers, as `init_ray` starts it (its docstring says why).
+        ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.ERROR,
+                 _system_config={"prestart_worker_first_driver": False})
     yield ray
     ray.shutdown()
 

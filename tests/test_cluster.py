@@ -162,7 +162,7 @@ def faulty_sweep(ray_cluster, mlflow_s3_server, s3_server, tmp_path_factory):
     sweep_id = re.search(r"sweep (test-cluster-\w+-\d{8}-\d{6}-\w{4}):", output).group(1)
     client, found = runs(mlflow_s3_server.uri, name)
     by_file = {Path(r.data.params["env.options.pid_file"]).name: r for r in found}
-    return {"name": name, "sweep_id": sweep_id, "output": output, "client": client,
+    return {"name": name, "job": job, "sweep_id": sweep_id, "output": output, "client": client,
             "runs": found, "write_kill": by_file.get("write-kill.pids"),
             "sigkill": by_file.get("sigkill.pids"), "victim": victim,
             "write_kill_pids": write_kill, "sigkill_pids": sigkill, "tmp": tmp}
@@ -174,6 +174,23 @@ def test_one_finished_mlflow_run_per_trial(faulty_sweep):
     assert {r.info.status for r in runs_} == {"FINISHED"}
     assert "Trial status: 2 TERMINATED" in faulty_sweep["output"]
     assert len({r.data.tags["trial_id"] for r in runs_}) == 2
+
+
+def lle(args: list[str], cluster, tmp_path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "lle_service.cli", *args],
+                          env=client_env(tmp_path, cluster.token), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_status_and_logs_of_the_sweeps_job(faulty_sweep, ray_cluster, tmp_path):
+    job = faulty_sweep["job"]
+    res = lle(["status", job, "--address", ray_cluster.address], ray_cluster, tmp_path)
+    assert res.returncode == 0 and f"{job}: SUCCEEDED" in res.stdout, res.stdout + res.stderr
+    # The sweep file was staged into the job's working dir.
+    assert "python -m lle_service.cli sweep submitted/cluster.yaml" in res.stdout
+    res = lle(["logs", job, "--address", ray_cluster.address], ray_cluster, tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f'"sweep_id": "{faulty_sweep["sweep_id"]}"' in res.stdout  # the driver's summary
 
 
 def test_trials_ran_on_worker_nodes_and_say_which(faulty_sweep, ray_cluster):

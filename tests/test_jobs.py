@@ -1,12 +1,13 @@
-"""Sweeps as Ray jobs on a real `ray start --head` cluster with token authentication:
-`lle-service submit / status / logs`, and plain `ray job submit`."""
+"""Sweeps as Ray jobs on a real `ray start --head` cluster with token authentication: the
+token lookup, the staged working dir and runtime env of `lle-service submit`, a client
+without the token, and plain `ray job submit`. A sweep submitted with `lle-service submit`,
+then `status` and `logs` of its job: tests/test_cluster.py (its fault sweep)."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import pytest
@@ -150,13 +151,11 @@ def test_staged_working_dir_and_runtime_env(tmp_path):
 
 
 @pytest.mark.integration
-def test_submit_runs_a_sweep_on_a_token_protected_head(ray_head_cluster, mlflow_server,
-                                                       tmp_path):
+def test_status_without_the_token_or_with_a_wrong_one_sends_nothing(ray_head_cluster, tmp_path):
+    """`lle-service submit` of a sweep to this token-protected head, then `status` and
+    `logs` of its job, are tests/test_cluster.py's (its fault sweep is that job); here, what
+    a client without the right token gets."""
     head = ray_head_cluster
-    sweep = tmp_path / "job_sweep.yaml"
-    sweep.write_text(yaml.safe_dump({"name": "test-job-sweep", "base": TINY_BASE,
-                                     "grid": {"seed": [0, 1]}}))
-
     # Without a token nothing is sent (issue 12, part 6): one line.
     res = lle("status", "nope", "--address", head["address"],
               env=client_env(tmp_path, None), cwd=tmp_path, timeout=120)
@@ -168,28 +167,6 @@ def test_submit_runs_a_sweep_on_a_token_protected_head(ray_head_cluster, mlflow_
               env=client_env(tmp_path, "not-the-token"), cwd=tmp_path, timeout=120)
     assert res.returncode == 2 and ("403" in res.stderr or "Authentication" in res.stderr), (
         res.stdout + res.stderr)
-
-    env = client_env(tmp_path, head["token"])
-    job = f"lle-test-{uuid.uuid4().hex[:8]}"
-    res = lle("submit", str(sweep), "--address", head["address"], "--tracking-uri",
-              mlflow_server, "--storage", str(tmp_path / "tune"), "--submission-id", job,
-              env=env, cwd=tmp_path, timeout=600)
-    assert res.returncode == 0, res.stdout[-5000:] + res.stderr[-3000:]
-    assert f"job {job} SUCCEEDED" in res.stdout
-    assert "Trial status: 2 TERMINATED" in res.stdout  # Tune's progress, streamed back
-
-    res = lle("status", job, "--address", head["address"], env=env, cwd=tmp_path, timeout=120)
-    assert res.returncode == 0 and f"{job}: SUCCEEDED" in res.stdout, res.stdout + res.stderr
-    assert "python -m lle_service.cli sweep submitted/job_sweep.yaml" in res.stdout
-    res = lle("logs", job, "--address", head["address"], env=env, cwd=tmp_path, timeout=120)
-    assert res.returncode == 0 and '"sweep_id": "test-job-sweep-' in res.stdout
-
-    client = MlflowClient(tracking_uri=mlflow_server)
-    exp = client.get_experiment_by_name("test-job-sweep")
-    runs = client.search_runs([exp.experiment_id])
-    assert len(runs) == 2 and {r.info.status for r in runs} == {"FINISHED"}
-    assert {r.data.tags["seed"] for r in runs} == {"0", "1"}
-    assert len({r.data.tags["sweep_id"] for r in runs}) == 1
 
 
 @pytest.mark.integration

@@ -26,7 +26,10 @@ from lle_service.cli import main
 pytestmark = pytest.mark.integration
 
 GRID_POINTS = 40
-REPS = 2000
+#: Bootstrap replicates of the synthetic report. rliable resamples in a Python loop (the
+#: report's main cost: 2,000 took ~55 s here); at 500 the Monte-Carlo error of a 95%
+#: percentile CI endpoint is ~3% of the CI's width, well inside `assert_ci_close`'s 15%.
+REPS = 500
 EXPERIMENT = "report-synthetic"
 COMMIT = "1" * 40
 VERSIONS = {"torch": "2.13.0+cpu", "ray": "2.60.0", "mlflow": "3.18.0", "robosuite": "1.5.2",

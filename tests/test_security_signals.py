@@ -138,9 +138,11 @@ def assert_one_clean_line(cmd: Command, command: str, signame: str, since: int) 
     return after[0]
 
 
+# SIGTERM has no case of its own: the third case stops the run with SIGTERM, through the
+# handler that SIGINT and SIGTERM share (lle_service/orchestration/signals.py), and proves
+# in the same run that an ignored SIGINT stays ignored. One `train` process fewer (~40 s).
 @pytest.mark.parametrize("first, then, code", [
     (signal.SIGINT, None, 130),
-    (signal.SIGTERM, None, 143),
     (signal.SIGINT, signal.SIGTERM, 143),  # SIGINT ignored at start, then SIGTERM
 ])
 def test_train_stops_cleanly_on_a_signal(tmp_path, first, then, code):

@@ -104,7 +104,13 @@ def init_ray(address: str | None = None) -> None:
     start`` left on this machine (it reads /tmp/ray/ray_current_cluster), which is not what
     "in-process" promises. Loopback: see ``use_loopback_node_ip``;
     ``tests/test_security_network.py`` checks every listening socket of the processes this
-    starts."""
+    starts.
+
+    No prestarted workers: Ray starts one idle Python worker per CPU when the first driver
+    connects (``prestart_worker_first_driver``); ``train`` runs its algorithm in this
+    process and a sweep's trials start the workers they need, so the idle ones only cost
+    CPU (measured: a 300-step ``train`` on 2 cores used 30.5 and 32.3 s of CPU, all its
+    processes summed, with them; 27.3 and 28.0 s without)."""
     import ray
 
     if ray.is_initialized():
@@ -116,7 +122,8 @@ def init_ray(address: str | None = None) -> None:
     else:
         use_loopback_node_ip()
         ray.init(address="local", include_dashboard=False, logging_level=logging.ERROR,
-                 _node_ip_address="127.0.0.1")
+                 _node_ip_address="127.0.0.1",
+                 _system_config={"prestart_worker_first_driver": False})
 
 
 def use_loopback_node_ip() -> None:
