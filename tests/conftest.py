@@ -48,6 +48,24 @@ def pytest_runtest_setup(item):
                     "CLUSTER_MODULES in tests/conftest.py", pytrace=False)
 
 
+#: The session's multi-node cluster once started (``ray_cluster``), for the hook below.
+_clusters: list["RayCluster"] = []
+
+
+def pytest_runtest_teardown(item, nextitem):
+    """Stop the cluster once the last test that uses it is done, not at the session's end:
+    idle, its three nodes take ~5 s of CPU a minute from the other worker. A worker runs the
+    cluster's unit in collection order (and without xdist the session does), so that test
+    is the last one of ``session.items`` that uses it."""
+    if _clusters and item is _last_cluster_test(item.session):
+        _clusters.pop().stop()
+
+
+def _last_cluster_test(session) -> pytest.Item | None:
+    users = [it for it in session.items if CLUSTER_FIXTURES & set(it.fixturenames)]
+    return users[-1] if users else None
+
+
 @pytest.hookimpl(optionalhook=True)
 def pytest_xdist_make_scheduler(config, log):
     from xdist.scheduler import LoadScopeScheduling
@@ -171,7 +189,7 @@ def mlflow_server(tmp_path_factory):
 @pytest.fixture(scope="module")
 def restartable_mlflow(tmp_path_factory):
     """An `mlflow server` of the module's own (local artifacts) that its tests stop and
-    start again on the same port (each leaves it running); yields the ``MlflowServer``."""
+    start again on the same port; yields the ``MlflowServer``."""
     root = tmp_path_factory.mktemp("mlflow-outage")
     server = MlflowServer(root, str(root / "artifacts"))
     server.start()
@@ -344,6 +362,7 @@ class RayCluster:
         import tempfile
 
         self.root = root
+        self.stopped = False
         self.bin = Path(sys.executable).parent
         self.base_env = {k: v for k, v in os.environ.items()
                          if k not in ("RAY_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH",
@@ -489,6 +508,9 @@ class RayCluster:
         import shutil
         from concurrent.futures import ThreadPoolExecutor
 
+        if self.stopped:
+            return
+        self.stopped = True
         with ThreadPoolExecutor(len(self.workers) + 1) as pool:
             list(pool.map(lambda node: node.stop(grace_s=5), [*self.workers, self.head]))
         shutil.rmtree(self.head_home, ignore_errors=True)
@@ -502,9 +524,10 @@ def ray_cluster(tmp_path_factory, s3_server):
     try:
         cluster.add_worker()
         cluster.add_worker()
+        _clusters.append(cluster)
         yield cluster
     finally:
-        cluster.stop()
+        cluster.stop()  # at once if stopped after its last test (pytest_runtest_teardown)
 
 
 @pytest.fixture(scope="session")

@@ -94,6 +94,10 @@ def steps_of(client: MlflowClient, run_id: str) -> list[int]:
 
 
 def wait_for(what: str, predicate, proc: subprocess.Popen, log: Path, timeout_s: float = 300):
+    """Poll ``predicate`` every 2 s: a poll is 3-4 MLflow requests (measured: 15 s of the
+    server's CPU for 900 of them, taken from the other test worker), and a paced trial
+    needs at least 3 s per 100 env steps, so a fault still strikes within a logged row of
+    the step it waits for."""
     deadline = time.monotonic() + timeout_s
     while True:
         value = predicate()
@@ -101,7 +105,7 @@ def wait_for(what: str, predicate, proc: subprocess.Popen, log: Path, timeout_s:
             return value
         assert proc.poll() is None, f"ended before {what}:\n{log.read_text()[-5000:]}"
         assert time.monotonic() < deadline, f"no {what} in time:\n{log.read_text()[-3000:]}"
-        time.sleep(0.5)
+        time.sleep(2)
 
 
 def pids(path: Path) -> list[int]:

@@ -21,8 +21,16 @@ def tracker(uri: str, budget_s: float) -> RunTracker:
                       max_queued_rows=100)
 
 
-def test_rows_logged_while_the_server_is_down_arrive_once_it_is_back(restartable_mlflow):
-    server = restartable_mlflow
+@pytest.fixture()
+def server(restartable_mlflow):
+    """The module's server, running: a test that needs it no more leaves it down (a start
+    is ~10 s of CPU)."""
+    if restartable_mlflow.proc is None:
+        restartable_mlflow.start()
+    return restartable_mlflow
+
+
+def test_rows_logged_while_the_server_is_down_arrive_once_it_is_back(server):
     run = tracker(server.uri, budget_s=300)
     for step in (100, 200):
         run.log_metrics({"env_steps": step, "loss": step / 10}, step=step)
@@ -43,8 +51,7 @@ def test_rows_logged_while_the_server_is_down_arrive_once_it_is_back(restartable
     assert client.get_run(run.run_id).info.status == "FINISHED"
 
 
-def test_past_the_retry_budget_the_run_fails_with_one_line(restartable_mlflow):
-    server = restartable_mlflow
+def test_past_the_retry_budget_the_run_fails_with_one_line(server):
     run = tracker(server.uri, budget_s=3)
     run.log_metrics({"env_steps": 100}, step=100)
     run.flush()
@@ -65,17 +72,14 @@ def test_past_the_retry_budget_the_run_fails_with_one_line(restartable_mlflow):
     assert [m.step for m in client.get_metric_history(run.run_id, "env_steps")] == [100]
 
 
-def test_a_full_queue_fails_the_same_way(restartable_mlflow):
-    server = restartable_mlflow
+def test_a_full_queue_fails_the_same_way(server):
     run = RunTracker(uri=server.uri, experiment="test-queue", run_name="full", params={},
                      tags={}, resolved_yaml="", retry_budget_s=300, max_queued_rows=2)
-    server.stop()
-    try:
-        run.log_metrics({"x": 1}, step=1)
-        run.log_metrics({"x": 2}, step=2)
-        with pytest.raises(TrackingUnavailable, match=r"behind by 3 rows "
-                           r"\(tracking.max_queued_rows=2\).* at env steps 1..3 were not "
-                           r"logged"):
-            run.log_metrics({"x": 3}, step=3)
-    finally:
-        server.start()
+    server.stop()  # left down: the `server` fixture starts it for a test that needs it
+    run.log_metrics({"x": 1}, step=1)
+    run.log_metrics({"x": 2}, step=2)
+    with pytest.raises(TrackingUnavailable, match=r"behind by 3 rows "
+                       r"\(tracking.max_queued_rows=2\).* at env steps 1..3 were not "
+                       r"logged"):
+        run.log_metrics({"x": 3}, step=3)
+    run.queue.close()  # its sender stops retrying the server that stays down
