@@ -49,7 +49,7 @@ def pytest_runtest_setup(item):
 
 
 #: The session's multi-node cluster once started (``ray_cluster``), for the hook below.
-_clusters: list["RayCluster"] = []
+_clusters: list[RayCluster] = []
 
 
 def pytest_runtest_teardown(item, nextitem):

@@ -183,7 +183,7 @@ def test_one_finished_mlflow_run_per_trial(faulty_sweep):
 def lle(args: list[str], cluster, tmp_path: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "lle_service.cli", *args],
                           env=client_env(tmp_path, cluster.token), cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
 
 
 def test_status_and_logs_of_the_sweeps_job(faulty_sweep, ray_cluster, tmp_path):
