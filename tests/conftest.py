@@ -25,7 +25,7 @@ os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
 # the node id, which pytest 9.2's structured node ids ignore (pytest-xdist issue #1386).
 CLUSTER_FIXTURES = frozenset({"ray_cluster", "ray_head_cluster"})
 CLUSTER_MODULES = ("tests/test_cluster.py", "tests/test_jobs.py", "tests/test_security_leak.py")
-#: Started first, in this order (the slowest modules of a two-worker run, 700 to 40
+#: Started first, in this order (the slowest modules of a two-worker run, 650 to 40
 #: worker-seconds); the rest follow in collection order and fill the gaps.
 SLOWEST_FIRST = (CLUSTER_MODULES[0], "tests/test_security_signals.py",
                  "tests/test_fault_tolerance.py", "tests/test_training.py",
@@ -38,18 +38,28 @@ def _module(nodeid: str) -> str:
     return nodeid.split("::", 1)[0]
 
 
+def _uses_cluster(item: pytest.Item) -> bool:
+    return bool(CLUSTER_FIXTURES & set(item.fixturenames))
+
+
 @pytest.hookimpl(tryfirst=True)  # before pytest sets up the test's fixtures
 def pytest_runtest_setup(item):
     """A test of the cluster outside CLUSTER_MODULES would start a second cluster on the
     other worker: it fails, saying so, before any fixture starts."""
     module = _module(item.nodeid)
-    if CLUSTER_FIXTURES & set(item.fixturenames) and module not in CLUSTER_MODULES:
+    if _uses_cluster(item) and module not in CLUSTER_MODULES:
         pytest.fail(f"{item.nodeid} uses the multi-node cluster: add {module} to "
                     "CLUSTER_MODULES in tests/conftest.py", pytrace=False)
 
 
-#: The session's multi-node cluster once started (``ray_cluster``), for the hook below.
+#: The session's multi-node cluster once started (``ray_cluster``) and the last collected
+#: test that uses it, for the teardown hook below.
 _clusters: list[RayCluster] = []
+_last_cluster_test: list[pytest.Item] = []
+
+
+def pytest_collection_finish(session):
+    _last_cluster_test[:] = [it for it in session.items if _uses_cluster(it)][-1:]
 
 
 def pytest_runtest_teardown(item, nextitem):
@@ -57,13 +67,8 @@ def pytest_runtest_teardown(item, nextitem):
     idle, its three nodes take ~5 s of CPU a minute from the other worker. A worker runs the
     cluster's unit in collection order (and without xdist the session does), so that test
     is the last one of ``session.items`` that uses it."""
-    if _clusters and item is _last_cluster_test(item.session):
+    if _clusters and _last_cluster_test and item is _last_cluster_test[0]:
         _clusters.pop().stop()
-
-
-def _last_cluster_test(session) -> pytest.Item | None:
-    users = [it for it in session.items if CLUSTER_FIXTURES & set(it.fixturenames)]
-    return users[-1] if users else None
 
 
 @pytest.hookimpl(optionalhook=True)

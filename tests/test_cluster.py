@@ -73,6 +73,13 @@ def submit(cluster, sweep: Path, tracking_uri: str, storage: str, tmp_path: Path
     return proc
 
 
+def lle(args: list[str], cluster, tmp_path: Path) -> subprocess.CompletedProcess:
+    """A short `lle-service` command from the client's shell (``client_env``)."""
+    return subprocess.run([sys.executable, "-m", "lle_service.cli", *args],
+                          env=client_env(tmp_path, cluster.token), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120, check=False)
+
+
 def finish(proc: subprocess.Popen, log: Path, timeout_s: float = 600) -> str:
     try:
         proc.wait(timeout=timeout_s)
@@ -178,12 +185,6 @@ def test_one_finished_mlflow_run_per_trial(faulty_sweep):
     assert {r.info.status for r in runs_} == {"FINISHED"}
     assert "Trial status: 2 TERMINATED" in faulty_sweep["output"]
     assert len({r.data.tags["trial_id"] for r in runs_}) == 2
-
-
-def lle(args: list[str], cluster, tmp_path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lle_service.cli", *args],
-                          env=client_env(tmp_path, cluster.token), cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120, check=False)
 
 
 def test_status_and_logs_of_the_sweeps_job(faulty_sweep, ray_cluster, tmp_path):

@@ -152,9 +152,8 @@ def test_staged_working_dir_and_runtime_env(tmp_path):
 
 @pytest.mark.integration
 def test_status_without_the_token_or_with_a_wrong_one_sends_nothing(ray_head_cluster, tmp_path):
-    """`lle-service submit` of a sweep to this token-protected head, then `status` and
-    `logs` of its job, are tests/test_cluster.py's (its fault sweep is that job); here, what
-    a client without the right token gets."""
+    """What a client without the right token gets (submit, status and logs with it: the
+    module docstring)."""
     head = ray_head_cluster
     # Without a token nothing is sent (issue 12, part 6): one line.
     res = lle("status", "nope", "--address", head["address"],

@@ -40,10 +40,6 @@ EXPERIMENT = {
 }
 
 
-#: Env steps of the sweep's trial in the sweep test.
-SWEEP_STEPS = 2_500
-
-
 class Command:
     """A `python -m lle_service.cli ...` process in its own session, its output collected
     by a thread (so reading never blocks the test)."""
@@ -216,7 +212,8 @@ def test_sweep_stops_cleanly_with_a_checkpoint_and_resumes_from_it(tmp_path):
     base = {k: v for k, v in EXPERIMENT.items() if k not in ("seed", "tracking")}
     # Long enough that the trial is still training when SIGTERM comes (~4.5 s after the
     # third row): at 1,000 steps a run at 195 steps/s had finished first (0 runs KILLED).
-    base["stop"] = {"env_steps": SWEEP_STEPS}
+    steps_total = 2_500
+    base["stop"] = {"env_steps": steps_total}
     base["tracking"] = {"log_every_env_steps": 100}
     sweep = {"name": "signal-sweep", "base": base, "grid": {"seed": [0]},
              "checkpoint": {"every_iterations": 1000}, "max_concurrent_trials": 1}
@@ -261,5 +258,5 @@ def test_sweep_stops_cleanly_with_a_checkpoint_and_resumes_from_it(tmp_path):
     assert run.info.status == "FINISHED"
     history = client.get_metric_history(run.info.run_id, "env_steps")
     steps = [m.step for m in history]
-    assert steps == sorted(set(steps)) and steps[-1] >= SWEEP_STEPS  # one series, no repeats
+    assert steps == sorted(set(steps)) and steps[-1] >= steps_total  # one series, no repeats
     assert run.data.tags["tune.restored_from_env_steps"] == str(stopped_at)
