@@ -1,5 +1,6 @@
 """Latency of the light commands: ``lle-service validate`` on a small file, ``lle-service
---help`` and ``lle-service sweep --help``, each in fresh processes (issue 12).
+--help`` and ``lle-service sweep --help``, each in fresh processes (the hardened config
+loading must not make them slow).
 
     python benchmarks/cli_latency.py [--runs 7] [--file tune_configs/quickstart.yaml]
 

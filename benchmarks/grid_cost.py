@@ -1,4 +1,4 @@
-"""What the paper's full grid costs, extrapolated from measured trials (issue 15 part 3).
+"""What the paper's full grid costs, extrapolated from measured trials.
 
 For each paper grid, reads the runs of an MLflow experiment this machine ran under that
 grid's protocol, and per method

@@ -1,4 +1,4 @@
-"""Orchestration overhead of a sweep on a local multi-node Ray cluster (issue 14).
+"""Orchestration overhead of a sweep on a local multi-node Ray cluster.
 
 Starts a head with 0 CPUs and two 1-CPU worker nodes (``ray.cluster_utils.Cluster``: separate
 raylets, token authentication on) and a local ``mlflow server``, runs a sweep of short trials

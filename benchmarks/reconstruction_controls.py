@@ -1,5 +1,5 @@
 """Is the report's local reconstruction error informative on a sweep's checkpoints? Controls
-for the measure behind docs/results/ (issue 15: on Pendulum its median was about 1e-14).
+for the measure behind docs/results/ (on Pendulum its median was about 1e-14).
 
     python benchmarks/reconstruction_controls.py --tracking-uri URI --experiment NAME \
         [--episodes 2] [--out controls.csv]

@@ -21,7 +21,7 @@ import torch
 
 from lle_service.builder import lle_settings_for, model_config_for
 from lle_service.config import Experiment
-from lle_service.config.methods import METHODS
+from lle_service.config.methods import get_method
 from lle_service.envs import make_env
 from rllib_models.lle_connector import AddLLENeighbourColumns
 from rllib_models.lle_schedule import LLESchedule
@@ -59,7 +59,7 @@ class ReferenceSAC:
         self.low, self.high = self.env.action_space.low, self.env.action_space.high
         self.lle = lle_settings_for(experiment)
         model_config = model_config_for(experiment)
-        module_class = (SACLLERLModule if METHODS[experiment.method].uses_lle
+        module_class = (SACLLERLModule if get_method(experiment.method).uses_lle
                         else VanillaSACRLModule if model_config.get("architecture") == "vanilla"
                         else SACBackboneRLModule)
         self.module = module_class(

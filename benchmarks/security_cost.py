@@ -1,4 +1,4 @@
-"""What the issue-12 defences cost, measured in one run (docs/security.md).
+"""What the security defences cost, measured in one run (docs/security.md).
 
     python benchmarks/security_cost.py [--env Lift] [--method sac_lle] [--repeats 30]
 

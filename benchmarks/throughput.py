@@ -145,15 +145,16 @@ def worker(args: argparse.Namespace) -> None:
 
 
 def measure(path: str, case: str, method: str, token_size: int, steps: int,
-            architecture: str = "shared_encoder") -> dict:
+            architecture: str = "shared_encoder", repo: Path = REPO) -> dict:
     """Run one worker (``reference``, ``cleanrl`` or ``rllib``) in a fresh process; its
-    figures."""
-    cmd = [sys.executable, __file__, "--worker", path, "--case", case, "--method", method,
-           "--token-size", str(token_size), "--steps", str(steps),
-           "--architecture", architecture]
-    env = {**os.environ, "RAY_DISABLE_USAGE_STATS": "1", "PYTHONPATH": str(REPO)}
+    figures. ``repo``: the checkout whose code the worker runs (another one, e.g. a
+    ``git worktree`` of an earlier commit, for a before/after comparison)."""
+    cmd = [sys.executable, str(repo / "benchmarks" / "throughput.py"), "--worker", path,
+           "--case", case, "--method", method, "--token-size", str(token_size),
+           "--steps", str(steps), "--architecture", architecture]
+    env = {**os.environ, "RAY_DISABLE_USAGE_STATS": "1", "PYTHONPATH": str(repo)}
     for _attempt in range(3):
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=repo)
         # On a heavily loaded machine ray.init can miss Ray's fixed 30 s raylet start-up
         # window (ray/_private/node.py); nothing was measured yet, so start the worker again.
         if "timed out during startup" not in proc.stderr:

@@ -1,4 +1,5 @@
-"""Cost of one update step, SAC against SAC-LLE, in one process: issue 13's levers one by one.
+"""Cost of one update step, SAC against SAC-LLE, in one process: the update's speed levers
+one by one.
 
     python benchmarks/update_cost.py [--case halfcheetah] [--rounds 7] [--updates 40]
                                      [--variants sac sac_lle_separate sac_lle ...]
@@ -8,7 +9,7 @@ Variants (all on the same random minibatches; the networks are the CPU preset's:
 encoders D -> 256 -> d, heads 256 x 256, self-attention fusion over tokens of 8 features):
 
 * ``sac``: ``sac_update`` on the backbone.
-* ``sac_lle_separate``: SAC-LLE's update as it was before issue 13 (:func:`separate_steps_update`):
+* ``sac_lle_separate``: SAC-LLE's update before the levers (:func:`separate_steps_update`):
   the critic step runs the LLE encoder on s' twice (policy and target features) and on s
   once, then a separate L_rec step runs it on s again, with its own backward.
 * ``sac_lle``: ``sac_update`` with the LLE optimizer: one LLE-encoder forward per input,
@@ -73,7 +74,7 @@ VARIANTS = ("sac", "sac_lle_separate", "sac_lle", "sac_compiled", "sac_lle_compi
 
 def separate_steps_update(module, optimizers: SACOptimizers, lle_optimizer, hp, counters,
                           obs, actions, rewards, next_obs, terminateds) -> dict:
-    """SAC-LLE's update before issue 13, written out plainly: ``sac_update`` as it was (the
+    """SAC-LLE's update before the levers, written out plainly: ``sac_update`` as it was (the
     TD target through ``features`` and ``target_q_min``, which each run the LLE encoder on
     s'), then Algorithm 1's L_rec step on its own (another LLE-encoder forward on s, another
     backward). The reference of ``tests/test_update_levers.py``."""

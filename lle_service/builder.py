@@ -14,8 +14,10 @@ import torch
 from ray.tune.registry import register_env
 
 from lle_service.config import ConfigError, Experiment
-from lle_service.config.methods import METHODS
+from lle_service.config.methods import BUILTIN_FUSIONS, get_method, method_package
 from lle_service.envs import make_env
+from lle_service.plugins import BUILTIN_PACKAGE
+from rllib_models.aux_losses import import_object, load_loss_class
 from rllib_models.sac_algorithm import BackboneSACConfig
 
 #: The name under which our env creator is registered with Ray (in every process that
@@ -77,9 +79,37 @@ def _on_episode_end(*, episode, env_runner, metrics_logger, **kwargs) -> None:
         )
 
 
+def method_origin(name: str) -> str | None:
+    """``package:name`` of an installed method's plugin; None for a built-in method."""
+    package = method_package(name)
+    return None if package == BUILTIN_PACKAGE else f"{package}:{name}"
+
+
+def check_method_code(experiment: Experiment) -> None:
+    """Import the code the experiment's method names (its loss class, its own fusion), so a
+    plugin whose code is missing or wrong is one line (ConfigError) before Ray starts."""
+    spec = get_method(experiment.method)
+    origin = method_origin(experiment.method)
+    who = f"method {experiment.method}" + (f" (plugin {origin})" if origin else "")
+    fusion = spec.second_encoder_fusion
+    for field, path, kind in (("loss", spec.loss, "AuxiliaryLoss subclass"),
+                              ("second_encoder_fusion",
+                               fusion if fusion not in BUILTIN_FUSIONS else None, "class")):
+        if path is None:
+            continue
+        try:
+            obj = load_loss_class(path) if field == "loss" else import_object(path)
+            if not isinstance(obj, type):
+                raise TypeError(f"{path} is a {type(obj).__name__}, not a class")
+        except Exception as err:  # a plugin's import can raise anything: one line, no trace
+            text = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            raise ConfigError([f"{who}: {field} {path!r} (an {kind}) cannot be used: "
+                               f"{type(err).__name__}{': ' + text if text else ''}"]) from None
+
+
 def model_config_for(experiment: Experiment) -> dict[str, Any]:
     """The RLModule's model_config of an experiment (also used by benchmarks/)."""
-    method, sac, lle = METHODS[experiment.method], experiment.sac, experiment.lle
+    method, sac, lle = get_method(experiment.method), experiment.sac, experiment.lle
     model_config: dict[str, Any] = {
         "feature_dim": sac.feature_dim,
         "encoder_hidden": list(sac.encoder_hidden),
@@ -89,11 +119,20 @@ def model_config_for(experiment: Experiment) -> dict[str, Any]:
     }
     if sac.architecture == "vanilla":  # the schema allows it for plain SAC only
         model_config["architecture"] = "vanilla"
-    if method.auxiliary:
+    if method.loss:
         model_config.update(
-            auxiliary=method.auxiliary,
-            auxiliary_settings=sac.auxiliary.model_dump(exclude={"weight"}),
+            auxiliary=method.loss,  # the loss class's import path, imported by the module
+            auxiliary_name=experiment.method,
+            auxiliary_options=method.options.model_validate(experiment.method_options),
+            auxiliary_origin=method_origin(experiment.method),
+            auxiliary_hidden=sac.auxiliary.hidden,
             gamma=sac.gamma,
+        )
+    if method.second_encoder_fusion:
+        model_config.update(
+            second_encoder_fusion=method.second_encoder_fusion,
+            token_size=lle.token_size,
+            token_embed_dim=lle.token_embed_dim,
         )
     if method.uses_lle:
         model_config.update(
@@ -108,7 +147,7 @@ def model_config_for(experiment: Experiment) -> dict[str, Any]:
 
 def lle_settings_for(experiment: Experiment) -> dict[str, Any] | None:
     """The learner's LLE settings (None for methods without the LLE branch)."""
-    method, lle, protocol = METHODS[experiment.method], experiment.lle, experiment.protocol
+    method, lle, protocol = get_method(experiment.method), experiment.lle, experiment.protocol
     if not method.uses_lle:
         return None
     return {
@@ -148,6 +187,7 @@ def learner_resources(device: str) -> dict[str, Any]:
 def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
     """The full RLlib config of one experiment's training run."""
     register_env(RLLIB_ENV_NAME, rllib_env_creator)
+    check_method_code(experiment)
     protocol, sac = experiment.protocol, experiment.sac
     model_config = model_config_for(experiment)
     lle_settings = lle_settings_for(experiment)

@@ -16,7 +16,7 @@ report``) load only these two files: the module class and its ``model_config`` c
 config (``lle_service.builder``), the spaces from the env registry, and the state dict is
 loaded with ``strict=True``. RLlib's own files (``*.pkl``: cloudpickle of classes, connector
 state, optimizer state) are never opened here: unpickling them runs whatever code whoever
-wrote the folder or the MLflow artifact put in them (issue 12, part 3; docs/security.md).
+wrote the folder or the MLflow artifact put in them (docs/security.md).
 Resuming a sweep from its own Tune storage still restores RLlib's checkpoints: that storage
 is trusted (docs/security.md).
 """

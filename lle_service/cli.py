@@ -1,8 +1,8 @@
 """``lle-service``: the command line, the top layer of the service.
 
 Every subcommand is one line in :data:`COMMANDS`; its arguments and its handler live with the
-layer that does the work (``orchestration.commands``, ``report.commands``) or, for the two
-small config/env commands, here. Only the named command's module is imported, and command
+layer that does the work (``orchestration.commands``, ``report.commands``) or, for the
+small config/env/method commands, here. Only the named command's module is imported, and command
 modules import nothing heavy until their handler runs: ``lle-service --help``,
 ``lle-service X --help`` and ``lle-service validate`` never import torch, Ray, MLflow or
 matplotlib (``benchmarks/cli_latency.py`` measures it).
@@ -23,7 +23,8 @@ import sys
 COMMANDS: dict[str, tuple[str, str | None]] = {
     "train": ("train one experiment and log it to MLflow", "lle_service.orchestration.commands"),
     "validate": ("check experiment/sweep files, print every error", None),
-    "envs": ("list the registered environments", None),
+    "envs": ("list the environments, built in and installed", None),
+    "methods": ("list the built-in and installed methods and their options", None),
     "sweep": ("run a sweep file with Ray Tune (one MLflow run per trial)",
               "lle_service.orchestration.commands"),
     "submit": ("run a sweep on a Ray cluster as a Ray job", "lle_service.orchestration.commands"),
@@ -37,14 +38,7 @@ COMMANDS: dict[str, tuple[str, str | None]] = {
 }
 
 
-def print_config_errors(errors: list[str]) -> int:
-    """Print a ConfigError's lines to stderr; the exit code of a user's mistake (2)."""
-    for line in errors:
-        print(line, file=sys.stderr)
-    return 2
-
-
-# ---- validate, envs ---------------------------------------------------------------------
+# ---- validate, envs, methods ------------------------------------------------------------
 
 
 def _run_validate(args: argparse.Namespace) -> int:
@@ -54,7 +48,7 @@ def _run_validate(args: argparse.Namespace) -> int:
     for path in args.configs:
         try:
             config = load_config(path)  # a sweep is expanded (and kept) here, once
-            trials = None if isinstance(config, Experiment) else len(config.grid_points())
+            trials = None if isinstance(config, Experiment) else config.num_trials
         except ConfigError as err:
             failed = True
             print(f"INVALID {path}: {len(err.errors)} error(s)", file=sys.stderr)
@@ -65,7 +59,9 @@ def _run_validate(args: argparse.Namespace) -> int:
             print(f"OK {path}: experiment {config.run_name} "
                   f"({config.stop.env_steps:,} env steps, protocol {config.protocol.preset})")
         else:
-            print(f"OK {path}: sweep '{config.name}' with {trials} trial(s)")
+            sampled = (f" ({len(config.grid_points())} grid point(s) x {config.num_samples} "
+                       f"{config.search.algorithm} sample(s))" if config.search else "")
+            print(f"OK {path}: sweep '{config.name}' with {trials} trial(s){sampled}")
     return 1 if failed else 0
 
 
@@ -76,27 +72,80 @@ def register_validate(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=_run_validate)
 
 
-def _run_envs(args: argparse.Namespace) -> int:
-    from lle_service.envs import describe_env, known_env_names
+#: The line after the table: what `env.name` takes besides the listed names.
+GYMNASIUM_IDS_LINE = ("Any Gymnasium id works too: env: gymnasium:<id> (e.g. gymnasium:Reacher-v5, "
+                      "gymnasium:FetchReachDense-v4; gymnasium:<module>:<id> imports <module> "
+                      "first); validate builds it once to learn its dims.")
 
-    rows = [describe_env(name) for name in known_env_names()]
+
+def _run_envs(args: argparse.Namespace) -> int:
+    from lle_service.envs import describe_env, known_env_names, plugin_problems
+
+    names = known_env_names()  # loads the installed plugins; a broken one is an error line
+    # build=False: a plugin env without declared dims shows no dims rather than being built.
+    rows = [describe_env(name, build=False) for name in names]
     if args.json:
         print(json.dumps(rows, indent=2))
-        return 0
-    header = f"{'name':<32} {'family':<10} {'obs':>5} {'act':>4} {'horizon':>8}  description"
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        horizon = r.get("horizon")
-        print(f"{r['name']:<32} {r['family']:<10} {r['obs_dim']:>5} {r['action_dim']:>4} "
-              f"{horizon if horizon is not None else '-':>8}  {r.get('description', '')}")
-    return 0
+    else:
+        header = (f"{'name':<32} {'family':<10} {'package':<16} {'obs':>5} {'act':>4} "
+                  f"{'horizon':>8}  description")
+        print(header)
+        print("-" * len(header))
+        for r in rows:
+            dims = [("-" if r[k] is None else r[k]) for k in ("obs_dim", "action_dim", "horizon")]
+            print(f"{r['name']:<32} {r['family']:<10} {r['package']:<16} {dims[0]:>5} "
+                  f"{dims[1]:>4} {dims[2]:>8}  {r.get('description', '')}")
+        print(GYMNASIUM_IDS_LINE)
+    problems = plugin_problems()
+    for line in problems:
+        print(f"error: {line}", file=sys.stderr)
+    return 1 if problems else 0
 
 
 def register_envs(p: argparse.ArgumentParser) -> None:
-    p.description = "List environments with observation/action dims."
+    p.description = ("List the environments `env.name` can name: built in, and those installed "
+                     "packages add (entry points of the lle_service.envs group), with the "
+                     "package each comes from and its observation/action dims; any Gymnasium "
+                     "id works too, as gymnasium:<id>. A plugin that fails to load is one error "
+                     "line (exit code 1); the others are listed.")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_run_envs)
+
+
+def _run_methods(args: argparse.Namespace) -> int:
+    from lle_service.config.methods import get_method, installed_methods, method_package
+
+    names, errors = installed_methods()  # a broken plugin is one error line, never a crash
+    rows = []
+    for name in names:
+        spec = get_method(name)
+        rows.append({"name": name, "package": method_package(name),
+                     "description": spec.description, "loss": spec.loss,
+                     "second_encoder_fusion": spec.second_encoder_fusion,
+                     "options": spec.option_fields()})
+    if args.json:
+        print(json.dumps(rows, indent=2, default=str))
+    else:
+        header = f"{'name':<18} {'package':<24} description"
+        print(header)
+        print("-" * len(header))
+        for r in rows:
+            print(f"{r['name']:<18} {r['package']:<24} {r['description']}")
+            for field, info in r["options"].items():
+                print(f"{'':<19}method_options.{field}: {info['type']} = {info['default']!r}"
+                      + (f"  {info['description']}" if info["description"] else ""))
+    for line in errors:
+        print(f"error: {line}", file=sys.stderr)
+    return 1 if errors else 0
+
+
+def register_methods(p: argparse.ArgumentParser) -> None:
+    p.description = ("List the methods `method:` can name: built in, and those installed "
+                     "packages add (entry points of the lle_service.methods group), with the "
+                     "package each comes from and its method_options. A plugin that fails "
+                     "to load is one error line (exit code 1); the others are listed.")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_run_methods)
 
 
 # ---- dispatch ---------------------------------------------------------------------------

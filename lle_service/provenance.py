@@ -1,4 +1,4 @@
-"""Provenance of a training run (issue 15): the git commit of the code that ran, whether that
+"""Provenance of a training run: the git commit of the code that ran, whether that
 code had uncommitted changes, and the installed versions of the stack. ``RunTracker`` stores
 them as MLflow run tags on every run (``lle-service train`` and each sweep trial), and
 ``lle-service report`` prints the commits and versions it aggregates and flags a mix.

@@ -1,6 +1,6 @@
-"""Credentials in URIs: the one place that decides what of a URI is secret (issue 12,
-part 2). Standard library only, so every layer (also ``config``, which must not import
-MLflow) can use it.
+"""Credentials in URIs: the one place that decides what of a URI is secret (docs/security.md).
+Standard library only, so every layer (also ``config``, which must not import MLflow) can
+use it.
 
 ``redact_uri`` removes any RFC 3986 userinfo (also one written with a raw ``/``, ``?``,
 ``#`` or ``@`` in the password, or percent-escaped) and replaces the values of secret

@@ -9,10 +9,10 @@ protocol, hardware) and the run's provenance (git commit, dirty flag, installed 
 Metric rows never make training wait for the tracking server: they go into a bounded local
 queue (``MetricQueue``) that a background thread sends in order, retrying while the server
 is unreachable. Past ``tracking.retry_budget_s`` (or a full queue) the run fails with one
-line naming the env steps that were not logged (issue 14: an MLflow outage mid-trial loses
-nothing, and never leaves a silent gap).
+line naming the env steps that were not logged (an MLflow outage mid-trial loses nothing,
+and never leaves a silent gap).
 
-Secrets (issue 12, part 2; docs/security.md). A tracking URI may carry credentials
+Secrets (docs/security.md). A tracking URI may carry credentials
 (``https://user:password@host``, ``postgresql://user:password@db/mlflow``, ``?token=``).
 ``secure_tracking_uri`` moves them out of the URI into this process's environment, where
 MLflow's client reads them (``MLFLOW_TRACKING_USERNAME`` / ``MLFLOW_TRACKING_PASSWORD`` for
@@ -39,7 +39,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 from urllib.parse import unquote
 
 import mlflow
@@ -72,7 +72,7 @@ def resolve_tracking_uri(cli_uri: str | None = None, config_uri: str | None = No
     return client_uri(uri or f"sqlite:///{Path.cwd() / DEFAULT_DB}")
 
 
-# ---- credentials in tracking URIs (issue 12, part 2) -----------------------------------
+# ---- credentials in tracking URIs (docs/security.md) -----------------------------------
 
 class TrackingError(RuntimeError):
     """A tracking URI or server problem the user fixes (one line, no secret in it)."""
@@ -369,7 +369,7 @@ class MetricQueue:
         return send
 
 
-# ---- liveness: heartbeat and process identity (issue 12, part 5) -----------------------
+# ---- liveness: heartbeat and process identity (docs/security.md) -----------------------
 
 #: Unix time (s) of the run's last heartbeat: set at start and after every iteration.
 HEARTBEAT_TAG = "lle_service.heartbeat"
@@ -551,7 +551,7 @@ class RunTracker:
     def heartbeat(self) -> None:
         """Record that the run is alive; called after every training iteration. Sends at
         most one request per ``HEARTBEAT_EVERY_S`` and none while metric rows wait in the
-        queue (the server is slow or down: training never waits for it, issue 14); best
+        queue (the server is slow or down: training never waits for it); best
         effort, as a missed beat only makes the run look older."""
         now = time.time()
         self._period = max(self._period, now - self._last_iteration)
@@ -629,11 +629,84 @@ class RunTracker:
 #: The experiment tag MLflow's UI shows as the experiment's description.
 DESCRIPTION_TAG = "mlflow.note.content"
 
+# ---- how MLflow's UI opens the service's experiments -----------------------------------
+# MLflow 3.18's UI opens every experiment in its GenAI view (traces, judges, prompts), where
+# the runs are a click away under "Model training" and the runs table shows no metric. Its
+# sidebar switch "GenAI / Model training" decides, per browser (local storage), and the URL
+# parameter ``workflowType=machine_learning`` sets it for the page it opens; 3.18 derives the
+# experiment's kind from that switch, not from the experiment. So what makes the service's
+# experiments open on their runs is the link ``runs_table_url`` (printed by train and sweep)
+# together with a saved view of the runs table stored in the experiment (``RUNS_VIEW_TAG``).
 
-def ensure_experiment(client: MlflowClient, name: str, description: str | None = None) -> str:
+#: Where MLflow records an experiment's kind (the UI's kind selector writes it); the builds
+#: of the UI without the workflow switch read it to choose the runs view over the GenAI
+#: one. 3.18's own UI ignores it (see above); it costs one tag.
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+TRAINING_KIND = "custom_model_development"
+#: The id of the service's saved view of the runs table: the UI keeps a saved view ("Views ->
+#: Save view") in the experiment tag ``mlflow.sharedViewState.<id>`` as
+#: ``{"name", "createdAt", "state"}``, ``state`` the JSON of the table's settings, and opens
+#: it for ``?viewStateShareKey=<id>``; it is also listed under Views.
+RUNS_VIEW_ID = "lle-service"
+RUNS_VIEW_TAG = f"mlflow.sharedViewState.{RUNS_VIEW_ID}"
+
+
+class RunsView(NamedTuple):
+    """A saved view of the runs table: its name under Views and its columns in this order,
+    each (kind, key, width in pixels), kind one of MLflow's column groups (tags, metrics,
+    params)."""
+
+    name: str
+    columns: tuple[tuple[str, str, int], ...]
+
+
+#: The runs table of a trial experiment. The widths are what a 1,400-px-wide window shows
+#: beside the run name, the start time and MLflow's assistant panel.
+TRIAL_VIEW = RunsView("lle-service runs", (
+    ("tags", "method", 90), ("tags", "seed", 60), ("metrics", "env_steps", 90),
+    ("metrics", "eval/episode_return_mean", 170), ("tags", "env", 110),
+    ("metrics", "train/episode_return_mean", 170),
+))
+#: ``mlflow ui``'s own address (its default host and port): where the runs table of a
+#: store without a server (a SQLite file) opens once ``mlflow ui`` serves it.
+LOCAL_UI = "http://127.0.0.1:5000"
+
+
+def column_id(kind: str, key: str) -> str:
+    """The runs table's id of a column: MLflow's canonical ``kind.`key``` (as in its
+    search syntax)."""
+    return f"{kind}.`{key}`"
+
+
+def runs_view_tag(view: RunsView) -> str:
+    """The value of ``RUNS_VIEW_TAG`` for ``view``: the table shows its columns in its order
+    (MLflow's default columns, source, models and dataset, are not among them)."""
+    ids = [column_id(kind, key) for kind, key, _ in view.columns]
+    state = {"selectedColumns": ids, "columnOrder": ids,
+             "columnWidths": {column_id(kind, key): width for kind, key, width in view.columns}}
+    return json.dumps({"name": view.name, "createdAt": int(time.time() * 1000),
+                       "state": json.dumps(state)})
+
+
+def runs_table_url(uri: str, experiment_id: str) -> str:
+    """The MLflow UI page that opens the experiment on its runs table, in the service's
+    saved view, with the UI switched to "Model training". An http(s) tracking server serves
+    its UI at its own address; any other store (SQLite, a database) at ``mlflow ui``'s
+    (``LOCAL_UI``). Never carries credentials (``redact_uri``)."""
+    base = LOCAL_UI
+    if _is_http(uri):
+        base = redact_uri(uri).split("?", 1)[0].split("#", 1)[0].rstrip("/")
+    return (f"{base}/#/experiments/{experiment_id}/runs?workflowType=machine_learning"
+            f"&viewStateShareKey={RUNS_VIEW_ID}")
+
+
+def ensure_experiment(client: MlflowClient, name: str, description: str | None = None,
+                      view: RunsView = TRIAL_VIEW) -> str:
     """The id of MLflow experiment ``name``, created if missing, with ``description`` as its
-    description if it has none yet. With a local SQLite store its artifacts go to
-    ./mlartifacts of the working directory (not ./mlruns)."""
+    description, the runs kind and ``view`` as the saved view ``runs_table_url`` opens
+    (see above), each where it has none yet (a view the user saved over ours stays). With
+    a local SQLite store its artifacts go to ./mlartifacts of the working directory (not
+    ./mlruns)."""
     existing = client.get_experiment_by_name(name)
     if existing is None:
         artifact_location = None
@@ -645,13 +718,18 @@ def ensure_experiment(client: MlflowClient, name: str, description: str | None =
             # Created concurrently by another run of the same sweep.
             experiment_id = client.get_experiment_by_name(name).experiment_id
         existing = client.get_experiment(experiment_id)
-    if description and not existing.tags.get(DESCRIPTION_TAG):
+    wanted = {EXPERIMENT_KIND_TAG: TRAINING_KIND, RUNS_VIEW_TAG: runs_view_tag(view)}
+    if description:
+        wanted[DESCRIPTION_TAG] = description
+    for key, value in wanted.items():
+        if existing.tags.get(key):
+            continue
         try:
-            client.set_experiment_tag(existing.experiment_id, DESCRIPTION_TAG, description)
+            client.set_experiment_tag(existing.experiment_id, key, value)
         except mlflow.exceptions.MlflowException:
             # Another run set it between our read and write (SQLite raises on the duplicate
-            # key); either description will do.
-            if not client.get_experiment(existing.experiment_id).tags.get(DESCRIPTION_TAG):
+            # key); either value will do.
+            if not client.get_experiment(existing.experiment_id).tags.get(key):
                 raise
     return existing.experiment_id
 

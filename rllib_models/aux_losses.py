@@ -1,18 +1,24 @@
-"""Auxiliary-loss baselines on the shared backbone (paper §4.1; docs/design.md §4 "Baselines").
+"""The auxiliary-loss interface of a representation-learning method on the shared backbone,
+and the built-in baselines that use it (paper §4.1; docs/design.md §4 "Baselines";
+docs/extending.md "Add a method").
 
-Each baseline is one small ``AuxiliaryLoss`` subclass registered by method name. It acts on
-the backbone's encoder output z = e_r(x) (the critic step's features, with gradients), its
-loss is added to the critic loss with ``weight`` (so the critic optimizer trains the encoder
-and the loss's own networks), and ``after_update`` runs after each critic step (e.g. an EMA
-target). Its networks are learner-only: the module lists them as non-inference, so they
-never reach the env runners.
+A method's loss is one ``AuxiliaryLoss`` subclass, named by its spec
+(``lle_service.config.methods.MethodSpec.loss``, an import path). It acts on the features z
+of the encoder it trains (the backbone's reward encoder z = e_r(x), from the critic step's
+forward pass, with gradients; or the method's own second encoder), its loss is added to the
+critic loss with ``sac.auxiliary.weight`` in the one backward of the critic step, and
+``after_update`` runs after each critic step (e.g. an EMA target). Its parameters train with
+the critic optimizer, or with their own Adam when the loss sets ``lr``; either way the
+encoder gets the loss's gradient through the critic step. Its networks are learner-only:
+the module lists them as non-inference, so they never reach the env runners.
 """
 
 from __future__ import annotations
 
 import abc
+import importlib
 from copy import deepcopy
-from typing import Any, ClassVar
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -20,31 +26,40 @@ from torch import nn
 
 from rllib_models.sac_losses import polyak_update
 
-AUXILIARY_LOSSES: dict[str, type["AuxiliaryLoss"]] = {}
+
+class AuxiliaryLossError(RuntimeError):
+    """A method's loss broke its contract at run time (not a scalar, or not finite for an
+    installed method): one line naming the method, what it returned and where."""
 
 
 class AuxiliaryLoss(nn.Module, abc.ABC):
-    """Base class. Subclasses set ``name`` and implement ``forward``.
+    """Base class of a method's loss. Subclasses implement ``forward``; the module builds
+    them with keyword arguments only (pass ``**kwargs`` on to this constructor).
 
-    Args:
-        obs_dim, action_dim, feature_dim: D, A and the width of z.
+    Attributes set here:
+        name: the method's name; the loss is logged as ``aux/<name>``.
+        obs_dim, action_dim, feature_dim: D, A and d, the width of z.
         gamma: the discount (DBC's bisimulation target uses it).
-        settings: ``sac.auxiliary`` of the experiment (hidden width, EMA tau, ...).
+        hidden: ``sac.auxiliary.hidden``, the width the built-in baselines' MLPs use.
+        options: the method's ``method_options``, an instance of its spec's options model.
+        origin: ``package:name`` of an installed method's plugin, None for a built-in one;
+            an installed method's loss is checked to be finite (the update fails with one
+            line if not), a built-in one skips the update like any non-finite critic loss.
+        lr: None (default): the loss's parameters train with the critic optimizer at
+            ``protocol.critic_lr``. A float (set it in ``__init__``, e.g. from an option):
+            they get their own Adam at this rate (checkpointed with the learner), while the
+            encoder still gets the loss's gradient through the critic step.
     """
 
-    name: ClassVar[str]
+    lr: float | None = None
 
-    def __init__(self, *, obs_dim: int, action_dim: int, feature_dim: int, gamma: float,
-                 settings: dict[str, Any]):
+    def __init__(self, *, name: str, obs_dim: int, action_dim: int, feature_dim: int,
+                 gamma: float, hidden: int, options: Any, origin: str | None = None):
         super().__init__()
+        self.name, self.origin = name, origin
+        self.metric = f"aux/{name}"
         self.obs_dim, self.action_dim, self.feature_dim = obs_dim, action_dim, feature_dim
-        self.gamma = gamma
-        self.settings = settings
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        if getattr(cls, "name", None):
-            AUXILIARY_LOSSES[cls.name] = cls
+        self.gamma, self.hidden, self.options = gamma, hidden, options
 
     @abc.abstractmethod
     def forward(
@@ -56,9 +71,14 @@ class AuxiliaryLoss(nn.Module, abc.ABC):
         actions: torch.Tensor,
         rewards: torch.Tensor,
         next_obs: torch.Tensor,
+        terminateds: torch.Tensor,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """(scalar loss, detached statistics named ``aux/<name>...``). z [B, d] carries
-        gradients into the encoder; obs/next_obs [B, D], actions [B, A], rewards [B]."""
+        """(loss [] with its graph, detached scalar metrics logged as ``aux/<key>``).
+
+        z [B, d]: the features of the encoder this loss trains (``module.auxiliary_encoder()``
+        applied to obs), with gradients; obs / next_obs [B, D], actions [B, A] in [-1, 1],
+        rewards / terminateds [B] (float). ``module`` is the learner's RL module (its
+        encoders, heads and targets; call ``module.auxiliary_encoder()(next_obs)`` for z')."""
 
     def attach(self, module: nn.Module) -> None:
         """Called once by the module's ``setup`` after its representation exists, for losses
@@ -68,20 +88,32 @@ class AuxiliaryLoss(nn.Module, abc.ABC):
     def after_update(self, module: nn.Module) -> None:
         """Called after each critic step (EMA targets); default: nothing."""
 
+    def describe(self) -> str:
+        """How error lines name this loss's method."""
+        return f"method {self.name}" + (f" (plugin {self.origin})" if self.origin else "")
 
-def make_auxiliary_loss(name: str, **kwargs: Any) -> AuxiliaryLoss:
-    try:
-        cls = AUXILIARY_LOSSES[name]
-    except KeyError:
-        raise ValueError(
-            f"unknown auxiliary loss {name!r}; known: {', '.join(sorted(AUXILIARY_LOSSES))}"
-        ) from None
-    return cls(**kwargs)
+
+def import_object(path: str) -> Any:
+    """The object at ``package.module:Qualified.name`` (a spec's loss or fusion class)."""
+    module_name, _, qualname = path.partition(":")
+    obj: Any = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def load_loss_class(path: str) -> type[AuxiliaryLoss]:
+    """The ``AuxiliaryLoss`` subclass at import path ``path``; TypeError if it is none."""
+    cls = import_object(path)
+    if not (isinstance(cls, type) and issubclass(cls, AuxiliaryLoss)):
+        raise TypeError(f"{path} is a {type(cls).__name__}, not a subclass of "
+                        "rllib_models.aux_losses.AuxiliaryLoss")
+    return cls
 
 
 # --------------------------------------------------------------------------------------
 # The baselines (docs/design.md §4 "Baselines"). Shapes: B batch, D obs dim, A action dim,
-# d = feature_dim; every extra network is one hidden layer of ``settings["hidden"]`` (256),
+# d = feature_dim; every extra network is one hidden layer of ``hidden`` (256),
 # the depth of the backbone's encoder D -> 256 -> d.
 # --------------------------------------------------------------------------------------
 
@@ -103,52 +135,42 @@ class ReconstructionLoss(AuxiliaryLoss):
     """``sac_recon``: decoder z [B, d] -> x_hat [B, D], MSE to x (SAC-AE, Yarats et al.
     2021, on state inputs)."""
 
-    name = "sac_recon"
-
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
-        self.decoder = _mlp(self.feature_dim, self.settings["hidden"], self.obs_dim)
+        self.decoder = _mlp(self.feature_dim, self.hidden, self.obs_dim)
 
     def forward(self, *, module: nn.Module, z: torch.Tensor, obs: torch.Tensor,
                 actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
-                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        loss = F.mse_loss(self.decoder(z), obs)
-        return loss, {f"aux/{self.name}": loss.detach()}
+                terminateds: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return F.mse_loss(self.decoder(z), obs), {}
 
 
 class NextObservationLoss(AuxiliaryLoss):
     """``sac_next``: forward model [z, a] [B, d+A] -> x'_hat [B, D], MSE to x' in
     observation space."""
 
-    name = "sac_next"
-
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
-        self.model = _mlp(self.feature_dim + self.action_dim, self.settings["hidden"],
-                          self.obs_dim)
+        self.model = _mlp(self.feature_dim + self.action_dim, self.hidden, self.obs_dim)
 
     def forward(self, *, module: nn.Module, z: torch.Tensor, obs: torch.Tensor,
                 actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
-                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        loss = F.mse_loss(self.model(torch.cat([z, actions], dim=-1)), next_obs)
-        return loss, {f"aux/{self.name}": loss.detach()}
+                terminateds: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return F.mse_loss(self.model(torch.cat([z, actions], dim=-1)), next_obs), {}
 
 
 class RewardLoss(AuxiliaryLoss):
     """``sac_reward``: reward model [z, a] [B, d+A] -> r_hat [B], MSE to r."""
 
-    name = "sac_reward"
-
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
-        self.model = _mlp(self.feature_dim + self.action_dim, self.settings["hidden"], 1)
+        self.model = _mlp(self.feature_dim + self.action_dim, self.hidden, 1)
 
     def forward(self, *, module: nn.Module, z: torch.Tensor, obs: torch.Tensor,
                 actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
-                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                terminateds: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         predicted = self.model(torch.cat([z, actions], dim=-1)).squeeze(-1)
-        loss = F.mse_loss(predicted, rewards)
-        return loss, {f"aux/{self.name}": loss.detach()}
+        return F.mse_loss(predicted, rewards), {}
 
 
 class SPRLoss(AuxiliaryLoss):
@@ -162,38 +184,36 @@ class SPRLoss(AuxiliaryLoss):
 
     The target encoder is a copy of the backbone's reward encoder (``module.encoder``, made in
     ``attach``) and g' a copy of g; both move only by their own EMA in ``after_update``:
-    target <- tau * online + (1 - tau) * target, tau = ``settings["spr_target_tau"]``.
+    target <- tau * online + (1 - tau) * target, tau = ``method_options.target_tau``.
     """
 
-    name = "sac_spr"
     target_encoder: nn.Module  # made by attach(module)
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
-        d, hidden = self.feature_dim, self.settings["hidden"]
-        self.tau = float(self.settings["spr_target_tau"])
+        d, hidden = self.feature_dim, self.hidden
+        self.tau = float(self.options.target_tau)
         self.transition = _mlp(d + self.action_dim, hidden, d)
         self.projection = _mlp(d, hidden, d)
         self.prediction = _mlp(d, hidden, d)
         self.target_projection = _frozen_copy(self.projection)
 
     def attach(self, module: nn.Module) -> None:
-        self.target_encoder = _frozen_copy(module.encoder)
+        self.target_encoder = _frozen_copy(module.auxiliary_encoder())
 
     def forward(self, *, module: nn.Module, z: torch.Tensor, obs: torch.Tensor,
                 actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
-                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                terminateds: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         predicted_next = self.transition(torch.cat([z, actions], dim=-1))
         online = self.prediction(self.projection(predicted_next))
         with torch.no_grad():
             target = self.target_projection(self.target_encoder(next_obs))
-        loss = -F.cosine_similarity(online, target, dim=-1).mean()
-        return loss, {f"aux/{self.name}": loss.detach()}
+        return -F.cosine_similarity(online, target, dim=-1).mean(), {}
 
     @torch.no_grad()
     def after_update(self, module: nn.Module) -> None:
         polyak_update(
-            [*module.encoder.parameters(), *self.projection.parameters()],
+            [*module.auxiliary_encoder().parameters(), *self.projection.parameters()],
             [*self.target_encoder.parameters(), *self.target_projection.parameters()],
             self.tau,
         )
@@ -232,14 +252,13 @@ class DBCLoss(AuxiliaryLoss):
     that half of the distance to the untrained head's output.
     """
 
-    name = "sac_dbc"
     #: Bounds of the predicted sigma (the authors' ProbabilisticTransitionModel): the NLL's
     #: log(sigma) cannot run to -inf, nor sigma absorb every error.
     MIN_SIGMA, MAX_SIGMA = 1e-4, 10.0
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
-        d, hidden = self.feature_dim, self.settings["hidden"]
+        d, hidden = self.feature_dim, self.hidden
         self.transition = _mlp(d + self.action_dim, hidden, 2 * d)
         self.reward_model = _mlp(d, hidden, 1)
 
@@ -259,7 +278,7 @@ class DBCLoss(AuxiliaryLoss):
                                        self.gamma)
         bisim = ((z - z[j]).abs().sum(-1) - target).pow(2).mean()
         with torch.no_grad():
-            next_z = module.features(next_obs)
+            next_z = module.auxiliary_encoder()(next_obs)
         # Gaussian NLL per dimension, without the constant 0.5 log(2 pi).
         transition = (0.5 * ((next_z - mu) / sigma).pow(2) + sigma.log()).mean()
         sampled_next = mu + sigma * torch.randn_like(sigma)
@@ -268,8 +287,7 @@ class DBCLoss(AuxiliaryLoss):
 
     def forward(self, *, module: nn.Module, z: torch.Tensor, obs: torch.Tensor,
                 actions: torch.Tensor, rewards: torch.Tensor, next_obs: torch.Tensor,
-                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                terminateds: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         parts = self.losses(module, z, actions, rewards, next_obs)
         loss = parts["bisim"] + parts["transition"] + parts["reward"]
-        stats = {f"aux/dbc_{key}": value.detach() for key, value in parts.items()}
-        return loss, {f"aux/{self.name}": loss.detach(), **stats}
+        return loss, {f"dbc_{key}": value.detach() for key, value in parts.items()}

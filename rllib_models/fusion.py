@@ -28,7 +28,7 @@ class SelfAttentionFusion(nn.Module):
     it is written out (two batched matmuls and a softmax): for these shapes SDPA takes its
     math fallback there, whose masked-row handling (isneginf / all / where) made it 1.16x
     slower forward+backward and 1.8x slower without gradients at batch 256 and 32 tokens
-    (``benchmarks/attention_kernel.py``, issue 13).
+    (``benchmarks/attention_kernel.py``).
     """
 
     def __init__(self, num_features: int, token_size: int = 1, embed_dim: int = 16):

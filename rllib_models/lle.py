@@ -275,7 +275,7 @@ def solve_weights_gradient_descent(
     2 C_i w_i. The iteration runs on [B, K, K] tensors (O(B K^2) per step, no autograd graph)
     in float64; W is cast back to x's dtype at the end.
 
-    ``normalize`` (the default; issue 13): each neighbourhood's differences x_j - x_i are
+    ``normalize`` (the default): each neighbourhood's differences x_j - x_i are
     divided by their RMS length, i.e. the step uses C_i / (trace(C_i) / K_valid). W is
     invariant to that scale, and lr_W becomes a step on scale-free data: without it, lr_W
     meets the raw Gram of unscaled observations, where measured on random-action replay data

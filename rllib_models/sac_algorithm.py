@@ -60,6 +60,7 @@ from rllib_models.sac_learner import BackboneSACLearner
 from rllib_models.sac_lle_learner import SACLLELearner
 from rllib_models.sac_lle_module import SACLLERLModule
 from rllib_models.sac_module import SACBackboneRLModule, VanillaSACRLModule
+from rllib_models.second_encoder_module import SecondEncoderRLModule
 
 NUM_UPDATES_LIFETIME = "num_sac_updates_lifetime"
 BUFFER_SIZE = "replay_buffer_size"
@@ -100,8 +101,8 @@ class BackboneSACConfig(SACConfig):
         # n_max_z, lambda_rec, w_solver, closed_form_reg, batch_size, update_interval,
         # update_interval_unit.
         self.lle: dict[str, Any] | None = None
-        # Weight of an auxiliary-loss baseline's loss in the critic loss (if the module
-        # has one, see rllib_models.aux_losses).
+        # Weight of a method's auxiliary loss in the critic loss (if the module has one,
+        # see rllib_models.aux_losses).
         self.auxiliary_weight = 1.0
         # The stock EpisodeReplayBuffer is not created (our ring buffer replaces it).
         self.replay_buffer_config = {
@@ -152,6 +153,8 @@ class BackboneSACConfig(SACConfig):
             return RLModuleSpec(module_class=SACLLERLModule)
         if self.model_config.get("architecture") == "vanilla":
             return RLModuleSpec(module_class=VanillaSACRLModule)
+        if self.model_config.get("second_encoder_fusion"):
+            return RLModuleSpec(module_class=SecondEncoderRLModule)
         return RLModuleSpec(module_class=SACBackboneRLModule)
 
     def build_env_to_module_connector(self, env=None, spaces=None, device=None):

@@ -6,7 +6,8 @@ does not fit (docs/design.md §4, §7):
 * ``configure_optimizers_for_module``: the optimizer split of the backbone. The critic
   optimizer owns the reward encoder and both Q heads (the representation is trained by
   the critic loss); the actor optimizer owns only the actor head (it sees detached
-  features); a third owns log(alpha).
+  features); a third owns log(alpha); a fourth ("auxiliary") a method's auxiliary loss's
+  parameters when the loss has its own learning rate (else the critic optimizer has them).
 * ``_update``: one SAC step per minibatch (``rllib_models.sac_update.sac_update``, in
   CleanRL's order), including a Polyak step of the targets every
   ``target_network_frequency`` critic steps. RLlib's stock hook
@@ -30,8 +31,10 @@ from ray.rllib.algorithms.sac.torch.sac_torch_learner import SACTorchLearner
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.learner.learner import Learner
 from ray.rllib.policy.sample_batch import MultiAgentBatch
+from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
 from ray.rllib.utils.typing import ModuleID
 
+from rllib_models.aux_losses import AuxiliaryLossError
 from rllib_models.sac_module import SACBackboneRLModule
 from rllib_models.sac_update import (
     EAGER,
@@ -64,14 +67,20 @@ class BackboneSACLearner(SACTorchLearner):
         # The update's loss functions: compiled with torch.compile if the config asks.
         self._objectives = (compiled_objectives() if getattr(self.config, "compile_update", False)
                             else EAGER)
+        # Env steps sampled when the current update() call began (for error lines).
+        self._env_steps: int | None = None
 
     def configure_optimizers_for_module(self, module_id: ModuleID, config=None) -> None:
         module: SACBackboneRLModule = self._module[module_id].unwrapped()
-        for name, params, lr in (
+        optimizers = [
             ("critic", module.critic_parameters(), config.critic_lr),
             ("actor", module.actor_parameters(), config.actor_lr),
             ("alpha", [module.log_alpha], config.alpha_lr),
-        ):
+        ]
+        auxiliary = getattr(module, "auxiliary", None)
+        if auxiliary is not None and auxiliary.lr is not None and module.auxiliary_parameters():
+            optimizers.append(("auxiliary", module.auxiliary_parameters(), auxiliary.lr))
+        for name, params, lr in optimizers:
             self.register_optimizer(
                 module_id=module_id,
                 optimizer_name=name,
@@ -99,12 +108,17 @@ class BackboneSACLearner(SACTorchLearner):
             self._hyperparameters[module_id] = self._update_hyperparameters(module, config)
             self._optimizers[module_id] = self._update_optimizers(module_id, module)
         counters = self._counters.setdefault(module_id, SACCounters())
-        stats = sac_update(
-            module, self._optimizers[module_id], self._hyperparameters[module_id], counters,
-            batch[Columns.OBS], batch[Columns.ACTIONS], batch[Columns.REWARDS],
-            batch[Columns.NEXT_OBS], batch[Columns.TERMINATEDS],
-            objectives=self._objectives,
-        )
+        try:
+            stats = sac_update(
+                module, self._optimizers[module_id], self._hyperparameters[module_id], counters,
+                batch[Columns.OBS], batch[Columns.ACTIONS], batch[Columns.REWARDS],
+                batch[Columns.NEXT_OBS], batch[Columns.TERMINATEDS],
+                objectives=self._objectives,
+            )
+        except AuxiliaryLossError as err:
+            at = f"env step {self._env_steps:,}, " if self._env_steps is not None else ""
+            raise AuxiliaryLossError(
+                f"{err} (at {at}critic update {counters.critic_updates + 1:,})") from None
         if not stats:
             return torch.tensor(float("nan"))
         self._after_sac_step(module_id, module, batch, stats)
@@ -125,10 +139,13 @@ class BackboneSACLearner(SACTorchLearner):
         )
 
     def _update_optimizers(self, module_id: ModuleID, module: SACBackboneRLModule) -> SACOptimizers:
+        names = self.get_optimizers_for_module(module_id)
         return SACOptimizers(
             critic=self.get_optimizer(module_id, "critic"),
             actor=self.get_optimizer(module_id, "actor"),
             alpha=self.get_optimizer(module_id, "alpha"),
+            auxiliary=(self.get_optimizer(module_id, "auxiliary")
+                       if any(name == "auxiliary" for name, _ in names) else None),
         )
 
     def _after_sac_step(
@@ -177,6 +194,7 @@ class BackboneSACLearner(SACTorchLearner):
         through RLlib's ``update``. Statistics are flushed when the caller asks for
         reduced results (``_no_metrics_reduce`` False) or calls ``flush_stats``.
         """
+        self._env_steps = (kwargs.get("timesteps") or {}).get(NUM_ENV_STEPS_SAMPLED_LIFETIME)
         training_data = kwargs.get("training_data")
         batch = kwargs.get("batch", training_data.batch if training_data is not None else None)
         minibatch_size = kwargs.get("minibatch_size")

@@ -75,9 +75,10 @@ class SACLLERLModule(SACBackboneRLModule):
         return self.target_fusion(self.fused_input(obs, self.target_encoder))
 
     def update_features(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """f(s) and z_lle from ONE forward of the LLE encoder (issue 13): f(s) reads it
-        detached, the L_rec term of the same update reads it with gradients. Joint: the one
-        encoder is shared with SAC, so there is no separate branch (None)."""
+        """f(s) and z_lle from ONE forward of the LLE encoder (a second one would cost time
+        for the same values): f(s) reads it detached, the L_rec term of the same update reads
+        it with gradients. Joint: the one encoder is shared with SAC, so there is no separate
+        branch (None)."""
         if self.joint:
             return self.encoder(obs), None
         z_rew, z_lle = self.encoder(obs), self.lle_encoder(obs)

@@ -33,7 +33,7 @@ from ray.rllib.core.learner.utils import make_target_network
 from ray.rllib.core.rl_module.apis import InferenceOnlyAPI, QNetAPI, TargetNetworkAPI
 from ray.rllib.core.rl_module.torch.torch_rl_module import TorchRLModule
 
-from rllib_models.aux_losses import make_auxiliary_loss
+from rllib_models.aux_losses import AuxiliaryLoss, load_loss_class
 from rllib_models.sac_losses import bounded_log_std
 
 DEFAULT_MODEL_CONFIG: dict[str, Any] = {
@@ -91,12 +91,19 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
                 torch.tensor(math.log(float(cfg["initial_alpha"])), dtype=torch.float32)
             )
             if cfg.get("auxiliary"):
-                self.auxiliary = make_auxiliary_loss(
-                    cfg["auxiliary"], obs_dim=self.obs_dim, action_dim=self.action_dim,
-                    feature_dim=feature_dim, gamma=float(cfg.get("gamma", 0.99)),
-                    settings=dict(cfg.get("auxiliary_settings") or {}),
-                )
+                self.auxiliary = self._build_auxiliary(cfg, feature_dim)
                 self.auxiliary.attach(self)
+
+    def _build_auxiliary(self, cfg: dict[str, Any], feature_dim: int) -> AuxiliaryLoss:
+        """The method's loss (``cfg["auxiliary"]``: its class's import path), given z of the
+        width its encoder has (``auxiliary_feature_dim``, else f(s)'s)."""
+        return load_loss_class(cfg["auxiliary"])(
+            name=str(cfg.get("auxiliary_name") or cfg["auxiliary"]),
+            obs_dim=self.obs_dim, action_dim=self.action_dim,
+            feature_dim=getattr(self, "auxiliary_feature_dim", feature_dim),
+            gamma=float(cfg.get("gamma", 0.99)), hidden=int(cfg.get("auxiliary_hidden", 256)),
+            options=cfg.get("auxiliary_options"), origin=cfg.get("auxiliary_origin"),
+        )
 
     # ---- representation --------------------------------------------------------------
 
@@ -132,6 +139,15 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
         what the two share once."""
         return self.features(next_obs), self.target_features(next_obs)
 
+    def auxiliary_encoder(self) -> nn.Module:
+        """The encoder a method's auxiliary loss trains (its z): the reward encoder."""
+        return self.encoder
+
+    def auxiliary_input(self, features: torch.Tensor,
+                        separate: torch.Tensor | None) -> torch.Tensor:
+        """z for the auxiliary loss from ``update_features``' outputs: f(s) = e_r(x) here."""
+        return features
+
     # ---- heads -----------------------------------------------------------------------
 
     def policy(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -158,14 +174,18 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
         return torch.min(self.target_q1(x), self.target_q2(x)).squeeze(-1)
 
     def critic_parameters(self) -> list[nn.Parameter]:
-        """What the critic loss trains: the representation and the Q heads."""
+        """What the critic optimizer trains: the representation, the Q heads and, unless
+        it has its own learning rate, an auxiliary loss's parameters."""
         params = [p for name in self.representation_names
                   for p in getattr(self, name).parameters()]
-        # An auxiliary loss is added to the critic loss: its networks train with it, except
-        # its frozen EMA targets (SPR), which only ``after_update`` moves.
-        if hasattr(self, "auxiliary"):
-            params += [p for p in self.auxiliary.parameters() if p.requires_grad]
+        if hasattr(self, "auxiliary") and self.auxiliary.lr is None:
+            params += self.auxiliary_parameters()
         return params + self.q_head_parameters()
+
+    def auxiliary_parameters(self) -> list[nn.Parameter]:
+        """What an auxiliary loss trains besides the representation: its networks, except
+        its frozen EMA targets (SPR), which only ``after_update`` moves."""
+        return [p for p in self.auxiliary.parameters() if p.requires_grad]
 
     def actor_parameters(self) -> list[nn.Parameter]:
         return list(self.actor.parameters())

@@ -8,11 +8,16 @@ alpha steps on the critic step's detached features; a Polyak step of the targets
 ``target_network_frequency`` critic steps.
 
 SAC-LLE (Algorithm 1) also takes one L_rec step on the LLE encoder and decoder per update.
-With an ``lle`` optimizer (and ``lambda_rec`` > 0) that step is part of the critic step
-(issue 13): the LLE encoder runs once on the minibatch (f(s) reads it detached, L_rec with
-gradients), and one backward runs over critic loss + lambda_rec * L_rec, whose parameter sets
-are disjoint, so each optimizer steps on exactly its own loss's gradients, as two separate
-steps would (``tests/test_update_levers.py`` checks the parameters).
+With an ``lle`` optimizer (and ``lambda_rec`` > 0) that step is part of the critic step,
+which saves an encoder forward and a backward: the LLE encoder runs once on the minibatch
+(f(s) reads it detached, L_rec with gradients), and one backward runs over critic loss +
+lambda_rec * L_rec, whose parameter sets are disjoint, so each optimizer steps on exactly its
+own loss's gradients, as two separate steps would (``tests/test_update_levers.py`` checks the
+parameters).
+
+A method's auxiliary loss (``rllib_models.aux_losses``) is added to the critic loss on the
+same forward pass and backward; its parameters step with the critic optimizer, or with their
+own (``SACOptimizers.auxiliary``) when the loss has its own learning rate.
 
 The losses are pure tensor functions (:func:`critic_objective`, :func:`actor_objective`) so
 ``torch.compile`` can take them (:func:`compiled_objectives`); the Python bookkeeping, the
@@ -26,6 +31,7 @@ from typing import Any, Callable
 
 import torch
 
+from rllib_models.aux_losses import AuxiliaryLossError
 from rllib_models.lle import reconstruction_loss
 from rllib_models.sac_losses import (
     actor_loss,
@@ -58,6 +64,9 @@ class SACOptimizers:
     #: SAC-LLE: the LLE encoder + decoder A, stepped on the update's L_rec term (None: no
     #: such term, e.g. plain SAC, or the joint variant whose L_rec step runs separately).
     lle: torch.optim.Optimizer | None = None
+    #: A method's auxiliary loss with its own learning rate (``AuxiliaryLoss.lr``): its
+    #: parameters, stepped on the critic step's backward (None: they are in ``critic``).
+    auxiliary: torch.optim.Optimizer | None = None
 
 
 @dataclass
@@ -98,7 +107,7 @@ def critic_objective(
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, dict[str, torch.Tensor]]:
     """The critic step's losses, a pure tensor function (no host syncs, no optimizer).
 
-    Returns the critic loss (twin MSE plus a baseline's weighted auxiliary loss) [scalar],
+    Returns the critic loss (twin MSE plus a method's weighted auxiliary loss) [scalar],
     lambda_rec * L_rec (eq. 3) on the module's separately trained representation, or None
     (lambda_rec 0, or the module has none), the features f(s) [B, F] with gradients, and
     detached statistics. The TD target is computed without gradients.
@@ -119,15 +128,35 @@ def critic_objective(
              "target_q_mean": target.mean()}
     loss = loss_q
     auxiliary = getattr(module, "auxiliary", None)
-    if auxiliary is not None:  # a baseline's auxiliary loss on z = e_r(x), added here
-        aux_loss, aux_stats = auxiliary(module=module, z=features, obs=obs, actions=actions,
-                                        rewards=rewards, next_obs=next_obs)
+    if auxiliary is not None:  # a method's auxiliary loss on its encoder's z, added here
+        aux_loss, aux_stats = auxiliary(
+            module=module, z=module.auxiliary_input(features, separate), obs=obs,
+            actions=actions, rewards=rewards, next_obs=next_obs, terminateds=terminateds)
+        if aux_loss.ndim != 0:  # a shape is known without a host sync
+            raise AuxiliaryLossError(
+                f"{auxiliary.describe()}: its loss has shape {list(aux_loss.shape)}, "
+                "expected a scalar (shape [])")
         loss = loss + auxiliary_weight * aux_loss
-        stats.update(aux_stats)
+        stats[auxiliary.metric] = aux_loss.detach()
+        for key, value in aux_stats.items():
+            stats[f"aux/{key}"] = value
     rec = None
     if lambda_rec > 0 and separate is not None:
         rec = lambda_rec * reconstruction_loss(obs, module.decoder(separate))
     return loss, rec, features, stats
+
+
+def _check_installed_loss(module, stats: dict[str, torch.Tensor]) -> None:
+    """After a non-finite critic loss: raise if an installed method's auxiliary loss is what
+    made it so (a bug in the plugin, never to be skipped silently); a built-in method's
+    update is skipped like any other. Runs only on that rare path: no cost per update."""
+    auxiliary = getattr(module, "auxiliary", None)
+    if auxiliary is None or auxiliary.origin is None:
+        return
+    value = stats[auxiliary.metric]
+    if not bool(torch.isfinite(value)):
+        raise AuxiliaryLossError(f"{auxiliary.describe()}: its loss is {value.item()}, "
+                                 "expected a finite scalar")
 
 
 def actor_objective(
@@ -186,11 +215,14 @@ def sac_update(
     finite = torch.isfinite(torch.stack([loss, rec]) if rec is not None else loss).tolist()
     finite = finite if isinstance(finite, list) else [finite]
     if not finite[0]:
+        _check_installed_loss(module, stats)
         counters.skipped_updates += 1
         return {}
     if rec is not None and not finite[1]:
         rec = None
     optimizers.critic.zero_grad(set_to_none=True)
+    if optimizers.auxiliary is not None:
+        optimizers.auxiliary.zero_grad(set_to_none=True)
     if rec is None:
         loss.backward()
     else:
@@ -199,6 +231,8 @@ def sac_update(
         # the LLE encoder and the decoder): one backward gives each optimizer its own grads.
         (loss + rec).backward()
     optimizers.critic.step()
+    if optimizers.auxiliary is not None:
+        optimizers.auxiliary.step()
     if rec is not None:
         optimizers.lle.step()
         stats["lle_rec_loss"] = rec.detach()

@@ -22,12 +22,12 @@ os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
 # (module fixtures are built once), the longest modules first. The multi-node cluster (a
 # session fixture: three raylets) must start once, so the modules that use it form one unit
 # of work. xdist's own `--dist loadgroup` cannot do this here: it marks a group by editing
-# the node id, which pytest 9.2's structured node ids ignore (pytest-xdist issue #1386).
+# the node id, which pytest 9.2's structured node ids ignore (pytest-xdist#1386).
 CLUSTER_FIXTURES = frozenset({"ray_cluster", "ray_head_cluster"})
 CLUSTER_MODULES = ("tests/test_cluster.py", "tests/test_jobs.py", "tests/test_security_leak.py")
 #: Started first, in this order (the slowest modules of a two-worker run, 650 to 40
 #: worker-seconds); the rest follow in collection order and fill the gaps.
-SLOWEST_FIRST = (CLUSTER_MODULES[0], "tests/test_security_signals.py",
+SLOWEST_FIRST = (CLUSTER_MODULES[0], "tests/test_security_signals.py", "tests/test_search.py",
                  "tests/test_fault_tolerance.py", "tests/test_training.py",
                  "tests/test_lle_learning.py", "tests/test_envs.py", "tests/test_report.py",
                  "tests/test_cluster_mlflow_queue.py", "tests/test_sweep.py",
@@ -290,11 +290,10 @@ def in_tmp_cwd(tmp_path, monkeypatch) -> Path:
 
 
 # --------------------------------------------------------------------------------------
-# A multi-node Ray cluster with token authentication (issues 7 and 14)
+# A multi-node Ray cluster with token authentication
 # --------------------------------------------------------------------------------------
 
 REPO = Path(__file__).resolve().parents[1]
-PLUGINS = Path(__file__).resolve().parent / "plugins"
 NODE_MARK = "LLE_TEST_RAY_NODE"  # in the environment of every process of a fixture node
 
 
@@ -359,8 +358,9 @@ class RayCluster:
 
     Nodes get their own HOME and TMPDIR, as separate machines would (nothing under one
     node's ``~`` or temp folder exists for another); the token reaches the workers as
-    ``RAY_AUTH_TOKEN``, the way KubeRay passes it. ``env`` (S3 endpoint and credentials,
-    the test env plugin on PYTHONPATH) goes to every node, so every trial process has it.
+    ``RAY_AUTH_TOKEN``, the way KubeRay passes it. ``env`` (S3 endpoint and credentials) goes
+    to every node; the test env plugin is an installed package (tests/plugins/lle_test_envs),
+    found by every trial process through its entry point.
     """
 
     def __init__(self, root: Path, env: dict[str, str]):
@@ -376,9 +376,8 @@ class RayCluster:
         self.base_env.update(
             RAY_AUTH_MODE="token", RAY_DISABLE_USAGE_STATS="1", PYTHONUNBUFFERED="1",
             PATH=f"{self.bin}{os.pathsep}{os.environ.get('PATH', '')}",
-            PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), str(PLUGINS),
+            PYTHONPATH=os.pathsep.join(filter(None, [str(REPO),
                                                      os.environ.get("PYTHONPATH")])),
-            LLE_SERVICE_ENV_PLUGINS="lle_test_envs",
             # A lost node is declared dead after ~3 s instead of ~15-25 s (Ray's defaults:
             # 3 s period, 5 failures), which keeps the node-loss test short.
             RAY_health_check_period_ms="1000", RAY_health_check_timeout_ms="1000",

@@ -1,4 +1,4 @@
-"""``sac.architecture: vanilla`` (issue 13 part 2): plain SAC in CleanRL's layout, independent
+"""``sac.architecture: vanilla``: plain SAC in CleanRL's layout, independent
 actor and twin critics on the raw observation, against the independent CleanRL-style loop of
 ``benchmarks/cleanrl_sac.py``; only method sac may use it."""
 

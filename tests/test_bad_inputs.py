@@ -1,4 +1,4 @@
-"""Hostile and mistaken input to the config layer (issue 12, part 1): a corpus of bad files,
+"""Hostile and mistaken input to the config layer: a corpus of bad files,
 sweeps and ``--set`` overrides, each run through the real command line
 (``lle_service.cli.main`` in-process, and a handful in fresh ``python -m lle_service.cli``
 processes). Every case must exit with the documented code (``validate``: 1; ``train``,
@@ -46,6 +46,8 @@ SWEEP = textwrap.dedent("""\
       method: sac
       stop: {env_steps: 6000}
 """)
+#: A sweep whose trials evaluate every 2,000 env steps (what a scheduler compares).
+EVALUATED_SWEEP = SWEEP.replace("  stop:", "  eval: {interval_env_steps: 2000}\n  stop:")
 BOMB = "".join(
     f"{name}: &{name} [{', '.join([f'*{prev}'] * 9) if prev else ', '.join(['lol'] * 9)}]\n"
     for prev, name in zip([None, "a", "b", "c", "d", "e", "f", "g"], "abcdefgh")
@@ -94,6 +96,11 @@ def _symlink_to_fifo(tmp: Path) -> Path:
     link = tmp / "link.yaml"
     link.symlink_to(_fifo(tmp))
     return link
+
+
+def _env(env: str) -> str:
+    """An experiment file whose ``env`` is ``env`` (YAML)."""
+    return f"env: {env}\nmethod: sac\nstop: {{env_steps: 6000}}\n"
 
 
 def _deep_block(depth: int) -> str:
@@ -204,6 +211,55 @@ CASES = [
     Case("variant-int-key", "grid.variants.0", SWEEP + "grid: {variants: [{1: 2}]}\n"),
     Case("params-date-value", "grid.params.sac.tau.0",
          SWEEP + "grid: {params: {sac.tau: [2020-01-01]}}\n"),
+    # ---- search blocks and schedulers -----------------------------------------------------
+    Case("search-loguniform-from-zero", "search.space.sac.tau",
+         SWEEP + "search: {num_samples: 2, space: {sac.tau: {loguniform: [0, 0.1]}}}\n"),
+    Case("search-bounds-unordered", "search.space.sac.tau",
+         SWEEP + "search: {num_samples: 2, space: {sac.tau: {uniform: [0.5, 0.1]}}}\n"),
+    Case("search-bound-inf", "search.space.sac.tau",
+         SWEEP + "search: {num_samples: 2, space: {sac.tau: {loguniform: [0.001, .inf]}}}\n"),
+    Case("search-unknown-distribution", "search.space.sac.tau",
+         SWEEP + "search: {num_samples: 2, space: {sac.tau: {logunifrom: [0.001, 0.1]}}}\n"),
+    Case("search-tau-above-one", "search.space.sac.tau",
+         SWEEP + "search: {num_samples: 2, space: {sac.tau: {loguniform: [0.001, 2]}}}\n"),
+    Case("search-float-for-int-field", "search.space.lle.window",
+         SWEEP + "search: {num_samples: 2, space: {lle.window: {uniform: [3, 7]}}}\n"),
+    Case("search-choice-out-of-range", "search.space.sac.gamma",
+         SWEEP + "search: {num_samples: 2, space: {sac.gamma: {choice: [0.9, 1.5]}}}\n"),
+    Case("search-choice-twice", "search.space.lle.window",
+         SWEEP + "search: {num_samples: 2, space: {lle.window: {choice: [3, 3]}}}\n"),
+    Case("search-path-also-on-grid", "search.space.sac.tau",
+         SWEEP + "grid: {params: {sac.tau: [0.01, 0.02]}}\n"
+         "search: {num_samples: 2, space: {sac.tau: {loguniform: [0.001, 0.1]}}}\n"),
+    Case("search-qrandint-floats", "search.space.protocol.batch_size",
+         SWEEP + "search: {num_samples: 2, space: {protocol.batch_size: "
+         "{qrandint: [16.5, 64, 16]}}}\n"),
+    Case("search-quniform-off-its-grid", "search.space.sac.tau",
+         SWEEP + "search: {num_samples: 2, space: {sac.tau: {quniform: [0.001, 0.05, 0.01]}}}\n"),
+    Case("search-seed-path", "search",
+         SWEEP + "search: {num_samples: 2, space: {seed: {randint: [0, 9]}}}\n"),
+    Case("search-trials-above-cap", "search",
+         SWEEP + f"grid: {{seed: {list(range(10))}}}\n"
+         "search: {num_samples: 1000, space: {sac.tau: {loguniform: [0.001, 0.1]}}}\n"),
+    Case("search-optuna-list-choice", "search.space.sac.actor_hidden",
+         SWEEP + "search: {num_samples: 2, algorithm: optuna, space: {sac.actor_hidden: "
+         "{choice: [[32], [64]]}}}\n"),
+    Case("search-no-samples", "search.num_samples",
+         SWEEP + "search: {num_samples: 0, space: {sac.tau: {loguniform: [0.001, 0.1]}}}\n"),
+    Case("search-unknown-algorithm", "search.algorithm",
+         SWEEP + "search: {num_samples: 2, algorithm: hyperopt, space: "
+         "{sac.tau: {loguniform: [0.001, 0.1]}}}\n"),
+    Case("scheduler-grace-past-stop", "scheduler.grace_env_steps",
+         EVALUATED_SWEEP + "scheduler: {type: asha, grace_env_steps: 10000}\n"),
+    Case("scheduler-without-evaluations", "scheduler.metric",
+         SWEEP + "scheduler: {type: asha, grace_env_steps: 1000}\n"),
+    Case("scheduler-grace-before-first-evaluation", "scheduler.grace_env_steps",
+         EVALUATED_SWEEP + "scheduler: {type: asha, grace_env_steps: 1000}\n"),
+    Case("scheduler-asha-field-for-median", "scheduler.reduction_factor",
+         EVALUATED_SWEEP + "scheduler: {type: median, grace_env_steps: 2000, "
+         "reduction_factor: 2}\n"),
+    Case("scheduler-unknown-type", "scheduler.type",
+         EVALUATED_SWEEP + "scheduler: {type: hyperband, grace_env_steps: 2000}\n"),
     # ---- credentials ----------------------------------------------------------------------
     Case("uri-password", "tracking.uri",
          GOOD + "tracking: {uri: 'http://alice:s3cr3tPW@mlflow.example:5000'}\n"),
@@ -241,6 +297,48 @@ CASES = [
     Case("huge-env-name", "env.name", f"env: {'A' * 200_000}\nmethod: sac\nstop: "
          "{env_steps: 6000}\n"),
     Case("huge-key", "Extra inputs", GOOD + f"? {'k' * 100_000}\n: 1\n"),
+    # ---- environments: Gymnasium ids (built once, in a child) and robosuite's options ------
+    Case("gym-id-unknown", "env.name: no Gymnasium environment is registered as 'Reacher-v9'; "
+         "close matches: gymnasium:Reacher-v5", _env("gymnasium:Reacher-v9")),
+    Case("gym-id-unversioned", "close matches: gymnasium:Hopper-v5", _env("gymnasium:Hopper")),
+    Case("gym-id-malformed", "env.name: expected gymnasium:<id> or gymnasium:<module>:<id>",
+         _env("'gymnasium:a:b:c'")),
+    Case("gym-id-module-missing", "env.name: importing 'lle_no_such_module'",
+         _env("gymnasium:lle_no_such_module:Foo-v0")),
+    Case("gym-id-unknown-option", "env.options.reward_dist_weigth: not an option of Reacher-v5 "
+         "(did you mean 'reward_dist_weight'?); allowed: xml_file, frame_skip",
+         _env("{name: gymnasium:Reacher-v5, options: {reward_dist_weigth: 2}}")),
+    Case("gym-id-unknown-option-closed-signature", "env.options.gravity: not an option of "
+         "Pendulum-v1; allowed: g", _env("{name: gymnasium:Pendulum-v1, options: {gravity: 9.8}}")),
+    Case("gym-id-render-mode", "env.options.render_mode: the service trains headless",
+         _env("{name: gymnasium:Reacher-v5, options: {render_mode: human}}")),
+    Case("gym-id-max-episode-steps", "env.options.max_episode_steps: the episode length is "
+         "protocol.horizon", _env("{name: gymnasium:Reacher-v5, options: "
+                                  "{max_episode_steps: 10}}")),
+    Case("gym-id-bad-option-value", "env.options: building Reacher-v5 with these options failed",
+         _env("{name: gymnasium:Reacher-v5, options: {frame_skip: many}}")),
+    Case("gym-id-discrete-action", "env.name: CartPole-v1 has the action space Discrete(2)",
+         _env("gymnasium:CartPole-v1")),
+    Case("gym-id-unflattenable-observation", "env.name: the observation space of "
+         "LleTest/TupleObservation-v0 cannot be flattened: a Tuple space",
+         _env("gymnasium:lle_test_envs:LleTest/TupleObservation-v0")),
+    Case("robosuite-unknown-robot", "env.options.robot: unknown robosuite robot 'Pandaa'; "
+         "allowed: Baxter", _env("{name: Door, options: {robot: Pandaa}}")),
+    Case("robosuite-unknown-controller", "env.options.controller: unknown robosuite controller "
+         "'OSC'; allowed: BASIC, HYBRID_MOBILE_BASE, WHOLE_BODY_IK, JOINT_TORQUE",
+         _env("{name: Lift, options: {controller: OSC}}")),
+    Case("robosuite-broken-controller", "env.options.controller: unknown robosuite controller "
+         "'JOINT_VELOCITY'; allowed: BASIC",
+         _env("{name: Wipe, options: {controller: JOINT_VELOCITY}}")),
+    Case("two-arm-one-single-arm-robot", "env.options.robots: one robot must be bimanual, "
+         "Panda is single-arm", _env("{name: TwoArmLift, options: {robots: [Panda]}}")),
+    Case("two-arm-three-robots", "env.options.robots: List should have at most 2 items",
+         _env("{name: TwoArmHandover, options: {robots: [Panda, Panda, Panda]}}")),
+    Case("two-arm-configuration", "env.options.env_configuration: 'single-robot' needs one "
+         "bimanual robot", _env("{name: TwoArmTransport, options: "
+                                "{env_configuration: single-robot}}")),
+    Case("single-arm-task-robots-list", "env.options.robots: Extra inputs are not permitted",
+         _env("{name: Lift, options: {robots: [Panda, Panda]}}")),
     # ---- --set (train) --------------------------------------------------------------------
     Case("set-through-number", "sac.gamma", sets=("sac.gamma.x=1",)),
     Case("set-through-list", "sac.actor_hidden", sets=("sac.actor_hidden.0=5",)),

@@ -1,4 +1,4 @@
-"""The auxiliary-loss baselines (issue 6; docs/design.md §4 "Baselines"): each loss trains the
+"""The auxiliary-loss baselines (docs/design.md §4 "Baselines"): each loss trains the
 encoder and the actor loss does not, each loss can learn a learnable target, SPR's target
 moves only by its EMA, DBC's distance is a symmetric pseudometric, no auxiliary network
 reaches the inference module, the schema validates the methods and settings, and each
@@ -16,7 +16,7 @@ from mlflow.tracking import MlflowClient
 
 from lle_service.builder import model_config_for
 from lle_service.config import ConfigError, Experiment, parse_config
-from lle_service.config.methods import METHODS, known_methods
+from lle_service.config.methods import get_method, known_methods
 from rllib_models.aux_losses import bisimulation_distance, gaussian_w2
 from rllib_models.sac_losses import actor_loss, squashed_gaussian_sample
 from rllib_models.sac_module import SACBackboneRLModule
@@ -34,15 +34,15 @@ SMALL = {"feature_dim": 16, "encoder_hidden": [64], "actor_hidden": [32],
          "critic_hidden": [32]}
 
 
-def experiment(method: str, **auxiliary: float) -> Experiment:
+def experiment(method: str, **options: float) -> Experiment:
     return Experiment.model_validate({
         "env": "Pendulum-v1", "method": method, "stop": {"env_steps": 6000},
-        "sac": {**SMALL, "auxiliary": {"hidden": 64, **auxiliary}},
+        "sac": {**SMALL, "auxiliary": {"hidden": 64}}, "method_options": options,
     })
 
 
 def make_module(method: str, *, inference_only: bool = False,
-                **auxiliary: float) -> SACBackboneRLModule:
+                **options: float) -> SACBackboneRLModule:
     """The backbone module with the builder's model_config for ``method``, on a synthetic
     D = 6, A = 2 task (the model_config does not depend on the env)."""
     torch.manual_seed(0)
@@ -50,7 +50,7 @@ def make_module(method: str, *, inference_only: bool = False,
         observation_space=gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32),
         action_space=gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32),
         inference_only=inference_only,
-        model_config=model_config_for(experiment(method, **auxiliary)),
+        model_config=model_config_for(experiment(method, **options)),
     )
     if not inference_only:
         module.make_target_networks()
@@ -72,7 +72,12 @@ def learnable_batch(seed: int = 0) -> dict[str, torch.Tensor]:
 
 def aux_loss(module: SACBackboneRLModule, batch: dict[str, torch.Tensor],
              ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    return module.auxiliary(module=module, z=module.features(batch["obs"]), **batch)
+    """The method's loss and its metrics named as the critic step logs them (the loss as
+    aux/<method>, the loss's own metrics as aux/<key>)."""
+    aux = module.auxiliary
+    loss, metrics = aux(module=module, z=module.features(batch["obs"]),
+                        terminateds=torch.zeros(BATCH), **batch)
+    return loss, {aux.metric: loss.detach(), **{f"aux/{k}": v for k, v in metrics.items()}}
 
 
 def trainable_aux_params(module: SACBackboneRLModule) -> list[torch.nn.Parameter]:
@@ -180,7 +185,7 @@ def test_aux_loss_decreases_on_a_fixed_learnable_batch(method):
 
 def test_spr_target_encoder_moves_only_by_its_ema():
     tau = 0.3
-    module, batch = make_module("sac_spr", spr_target_tau=tau), learnable_batch()
+    module, batch = make_module("sac_spr", target_tau=tau), learnable_batch()
     aux = module.auxiliary
     online_nets, target_nets = (module.encoder, aux.projection), (aux.target_encoder,
                                                                   aux.target_projection)
@@ -300,8 +305,9 @@ def test_inference_module_has_no_auxiliary_networks(method):
 
 def test_schema_knows_the_baselines_and_rejects_bad_names_and_settings():
     for method in BASELINES:
-        assert method in known_methods() and METHODS[method].auxiliary == method
-        assert not METHODS[method].uses_lle
+        spec = get_method(method)
+        assert method in known_methods() and spec.loss.startswith("rllib_models.aux_losses:")
+        assert not spec.uses_lle
     base = {"env": "Pendulum-v1", "stop": {"env_steps": 6000}}
 
     def errors(**data) -> list[str]:
@@ -314,14 +320,20 @@ def test_schema_knows_the_baselines_and_rejects_bad_names_and_settings():
     (error,) = errors(method="sac_dbc", sac={"auxiliary": {"weight": -0.5}})
     assert ": sac.auxiliary.weight: " in error and "-0.5" in error
     for tau in (0.0, 1.5):
-        (error,) = errors(method="sac_spr", sac={"auxiliary": {"spr_target_tau": tau}})
-        assert ": sac.auxiliary.spr_target_tau: " in error
-    (error,) = errors(method="sac_spr", sac={"auxiliary": {"spr_tau": 0.1}})
-    assert ": sac.auxiliary.spr_tau: " in error
-    edge = parse_config({**base, "method": "sac_spr",
-                         "sac": {"auxiliary": {"weight": 0, "spr_target_tau": 1}}})
+        (error,) = errors(method="sac_spr", method_options={"target_tau": tau})
+        assert ": method_options.target_tau: " in error
+    (error,) = errors(method="sac_spr", method_options={"spr_tau": 0.1})
+    assert ": method_options.spr_tau: Extra inputs are not permitted" in error
+    (error,) = errors(method="sac_recon", method_options={"target_tau": 0.1})
+    assert ": method_options.target_tau: Extra inputs are not permitted" in error
+    (error,) = errors(method="sac_spr", sac={"auxiliary": {"spr_target_tau": 0.1}})
+    assert ": sac.auxiliary.spr_target_tau: moved to method_options.target_tau" in error
+    edge = parse_config({**base, "method": "sac_spr", "sac": {"auxiliary": {"weight": 0}},
+                         "method_options": {"target_tau": 1}})
     assert isinstance(edge, Experiment)  # the closed ends of both ranges are allowed
-    assert (edge.sac.auxiliary.weight, edge.sac.auxiliary.spr_target_tau) == (0.0, 1.0)
+    assert (edge.sac.auxiliary.weight, edge.method_options) == (0.0, {"target_tau": 1.0})
+    default = parse_config({**base, "method": "sac_spr"})
+    assert default.method_options == {"target_tau": 0.01}  # stored with its defaults
 
 
 # ---- end to end --------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """Tests of the re-created Dexterous Gym catch and hand-over tasks (lle_service.envs.catch).
 
-Every expected number below is typed in from ``shared/specs/dexterous-catch-tasks.md`` (section
-numbers in the comments), not read from the implementation's tables, so each test can fail.
+Every expected number below is typed in from the catch task specification in
+``docs/environments.md`` (its subsections §C1 to §C11 in the comments), not read from the
+implementation's tables, so each test can fail.
 Real MuJoCo throughout; one env build is ~0.05 s, an env step ~2 ms, a settling reset ~15 ms.
 """
 
@@ -31,14 +32,14 @@ TASK_NAMES = [
 N_STEPS = 75
 _WRAPPED_NOTICE = "is different from the unwrapped version"
 
-# §3.3 / §15: palm body positions at qpos0 (+-1 mm).
+# §C3.3: palm body positions at qpos0 (+-1 mm).
 PALMS = {
     "CatchUnderarm": ((1, 1.06, 0.34), (1, 0.29, 0.34)),
     "CatchUnderarmHard": ((1, 1.36, 0.34), (1, -0.01, 0.34)),
     "CatchOverarm": ((1, 1.36, 0.44), (1, -0.01, 0.44)),
     "HandOver": ((1, 0.96, 0.14), (1, 0.54, 0.14)),
 }
-# §7: goal box 2, where every reset puts the goal (x, y, z intervals).
+# §C7: goal box 2, where every reset puts the goal (x, y, z intervals).
 GOAL_BOX_2 = {
     "CatchUnderarm": ((0.90, 1.10), (0.85, 1.02), (0.10, 0.40)),
     "CatchUnderarmHard": ((0.97, 1.03), (1.20, 1.27), (0.15, 0.35)),
@@ -49,7 +50,7 @@ GOAL_BOX_1 = {
     "CatchUnderarm": ((0.90, 1.10), (0.33, 0.50), (0.10, 0.40)),
     "CatchOverarm": ((0.90, 1.10), (-0.05, 0.05), (0.40, 0.50)),
 }
-# §5: finger/wrist actuators of one hand: (name, ctrlrange, kp, force limit).
+# §C5: finger/wrist actuators of one hand: (name, ctrlrange, kp, force limit).
 HAND_ACTUATORS = [
     ("WRJ1", (-0.489, 0.140), 5, 4.785), ("WRJ0", (-0.698, 0.489), 5, 2.175),
     ("FFJ3", (-0.349, 0.349), 1, 0.9), ("FFJ2", (0, 1.571), 1, 0.9),
@@ -64,13 +65,13 @@ HAND_ACTUATORS = [
     ("THJ2", (-0.209, 0.209), 1, 0.99), ("THJ1", (-0.524, 0.524), 1, 0.99),
     ("THJ0", (-1.571, 0), 1, 0.81),
 ]  # fmt: skip
-# §4: base DoF (joint suffix, gain g, bias stiffness k, joint damping).
+# §C4: base DoF (joint suffix, gain g, bias stiffness k, joint damping).
 BASE = [
     ("Translation_x", 100, 500, 400), ("Translation_y", 100, 500, 400),
     ("Translation_z", 40, 500, 400), ("Rotation_x", 500, 700, 100),
     ("Rotation_y", 200, 1000, 100), ("Rotation_z", 200, 1000, 100),
 ]  # fmt: skip
-# §5: per-hand joint order.
+# §C5: per-hand joint order.
 HAND_JOINTS = (
     "WRJ1 WRJ0 FFJ3 FFJ2 FFJ1 FFJ0 MFJ3 MFJ2 MFJ1 MFJ0 RFJ3 RFJ2 RFJ1 RFJ0 "
     "LFJ4 LFJ3 LFJ2 LFJ1 LFJ0 THJ4 THJ3 THJ2 THJ1 THJ0"
@@ -191,7 +192,8 @@ def test_options_are_validated_and_applied():
     assert (u.target_rotation, u.distance_threshold, u.dist_multiplier) == ("ignore", 0.05, 10.0)
     assert env.horizon == 5
     assert describe_env("BlockCatchOverarm-v0", {"target_rotation": "z"}, horizon=5) == {
-        "name": "BlockCatchOverarm-v0", "family": "dexgym", "obs_dim": 140, "action_dim": 52,
+        "name": "BlockCatchOverarm-v0", "family": "dexgym", "package": "lle-service",
+        "obs_dim": 140, "action_dim": 52,
         "horizon": 5, "description": get_env_spec("BlockCatchOverarm-v0").description,
     }  # fmt: skip
     env.close()
@@ -243,7 +245,7 @@ def test_bad_constructor_arguments_and_wrapping_a_non_goal_env_raise():
 
 
 def test_a_diverged_settling_reset_is_repeated(monkeypatch):
-    """§8.1 step 4: a reset during which MuJoCo reports a divergence is done again."""
+    """§C8.1 step 4: a reset during which MuJoCo reports a divergence is done again."""
     import lle_service.envs.catch.env as catch_module
 
     env = _dict_env("EggCatchUnderarm-v0").unwrapped
@@ -317,7 +319,7 @@ def test_actuators_and_action_mapping(block_env):
     names = [model.actuator(i).name for i in range(model.nu)]
     expected = [f"A_robot0:A_{a[0]}" for a in HAND_ACTUATORS]
     expected += [f"B_robot0:A_{a[0]}" for a in HAND_ACTUATORS]
-    if scene != "HandOver":  # §6.1: base blocks B (40-45) before A (46-51)
+    if scene != "HandOver":  # §C6.1: base blocks B (40-45) before A (46-51)
         expected += [f"{p}base:A_{b[0]}" for p in ("B_", "A_") for b in BASE]
     assert names == expected
     lo, hi = model.actuator_ctrlrange.T
@@ -333,7 +335,7 @@ def test_actuators_and_action_mapping(block_env):
             assert not model.actuator_forcelimited[i]
             joint = model.actuator_trnid[i, 0]
             assert model.dof_damping[model.jnt_dofadr[joint]] == damping
-            assert not model.jnt_limited[joint]  # inactive under MuJoCo 2.0 (§4)
+            assert not model.jnt_limited[joint]  # inactive under MuJoCo 2.0 (§C4)
     env.reset(seed=0)
     centre, half = (lo + hi) / 2, (hi - lo) / 2
     for action, ctrl in (
@@ -411,7 +413,7 @@ def test_reward_on_constructed_goals(scene, sparse):
         "2 cm off": goal + [0, 0.02, 0, 0, 0, 0, 0],
         "rotated 0.05 rad": np.concatenate([goal[:3], _rotated(q, [0, 0, 1], 0.05)]),
         "rotated 0.5 rad": np.concatenate([goal[:3], _rotated(q, [1, 0, 0], 0.5)]),
-        "negated quaternion": np.concatenate([goal[:3], -q]),  # same pose, d_rot = 2 pi (§9)
+        "negated quaternion": np.concatenate([goal[:3], -q]),  # same pose, d_rot = 2 pi (§C9)
     }  # fmt: skip
     achieved = np.stack(list(cases.values()))
     desired = np.broadcast_to(goal, achieved.shape)
@@ -515,7 +517,7 @@ def test_z_target_rotation_turns_about_world_z_only():
 @pytest.mark.parametrize("scene", ["CatchUnderarm", "CatchUnderarmHard"])
 def test_underarm_reset_settles_on_hand_b_and_zero_action_keeps_it_there(scene, obj):
     env = _dict_env(f"{obj}{scene}-v0")
-    y0 = 0.35 if scene == "CatchUnderarm" else 0.05  # §8.1 / §15
+    y0 = 0.35 if scene == "CatchUnderarm" else 0.05  # §C8.1
     for seed in (0, 1):
         env.reset(seed=seed)
         u = env.unwrapped
@@ -523,7 +525,7 @@ def test_underarm_reset_settles_on_hand_b_and_zero_action_keeps_it_there(scene, 
         assert abs(pos[0] - 1.0) < 0.03 and abs(pos[1] - y0) < 0.03, pos
         assert 0.30 < pos[2] < 0.345, pos
         assert u.data.time == pytest.approx(0.4)  # 10 settle steps x 20 x 2 ms
-        for prefix in ("A_", "B_"):  # the hands sag under gravity (§4)
+        for prefix in ("A_", "B_"):  # the hands sag under gravity (§C4)
             assert u.data.joint(f"{prefix}base:Translation_y").qpos[0] == pytest.approx(0.038,
                                                                                        abs=3e-3)
             assert u.data.joint(f"{prefix}base:Rotation_x").qpos[0] == pytest.approx(-0.020,
@@ -537,7 +539,7 @@ def test_underarm_reset_settles_on_hand_b_and_zero_action_keeps_it_there(scene, 
 
 
 def test_underarm_start_rotation_is_random_for_block_and_egg_but_not_for_the_pen():
-    """§8.1: only block and egg get a random start rotation, so only their settled states
+    """§C8.1: only block and egg get a random start rotation, so only their settled states
     depend on the reset seed (the physics itself is deterministic)."""
     for obj, randomised in (("Block", True), ("Egg", True), ("Pen", False)):
         env = _dict_env(f"{obj}CatchUnderarm-v0")
@@ -570,7 +572,7 @@ def test_overarm_reset_is_the_fixed_state_and_zero_action_drops_the_object(obj):
     for _ in range(N_STEPS):
         env.step(zero)
         heights.append(_object_qpos(env)[2])
-    assert heights[-1] < -0.9  # on the floor at z = -1 (§8.2)
+    assert heights[-1] < -0.9  # on the floor at z = -1 (§C8.2)
     # identical resets: the overarm start is not randomised
     obs_a, _ = env.reset(seed=1)
     obs_b, _ = env.reset(seed=2)

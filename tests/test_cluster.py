@@ -1,16 +1,18 @@
-"""Sweeps on a real multi-node Ray cluster (issue 14): a head with 0 CPUs and two worker nodes,
+"""Sweeps on a real multi-node Ray cluster: a head with 0 CPUs and two worker nodes,
 each its own raylet, token authentication on; Tune's storage and checkpoints on S3 (moto's
 server), MLflow's artifacts on S3 through `mlflow server --artifacts-destination s3://...`.
 
-One sweep, submitted with `lle-service submit`, runs two trials and takes two faults: one
+One sampled sweep (one configuration drawn by its search block, run at two grid points),
+submitted with `lle-service submit`, runs two trials and takes two faults: one
 trial's process is SIGKILLed mid-run by the test, the other kills itself halfway through
-writing a checkpoint (``ProbePendulum-v1``, tests/plugins). The tests below each check one
-property of that sweep: where trials ran, what is on S3, and that each fault lost and
-duplicated nothing. A worker node lost mid-trial is its own sweep (last in this file).
+writing a checkpoint (``ProbePendulum-v1``, tests/plugins/lle_test_envs). The tests below
+each check one property of that sweep: where trials ran, what is on S3, and that each fault
+lost and duplicated nothing. A worker node lost mid-trial is its own sweep (last in this file).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -38,7 +40,6 @@ TINY = {
 }
 
 
-PLUGINS = Path(__file__).resolve().parent / "plugins"
 #: Env steps of the fault sweeps' trials: faults strike at 300-400 steps, after two
 #: checkpoints, and the restored trial trains on from one of them.
 TOTAL_STEPS = 600
@@ -46,16 +47,14 @@ TOTAL_STEPS = 600
 
 def client_env(tmp_path: Path, token: str) -> dict[str, str]:
     """A user's shell on another machine: its own HOME, the head's token, no S3 access; the
-    test env plugin installed (`submit` validates the sweep here first)."""
+    test env plugin installed (a package in the venv: `submit` validates the sweep here
+    first)."""
     home = tmp_path / "client-home"
     home.mkdir(exist_ok=True)
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("RAY_", "AWS_", "MLFLOW_"))}
     env.update(HOME=str(home), RAY_AUTH_TOKEN=token, RAY_DISABLE_USAGE_STATS="1",
-               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
-               PYTHONPATH=os.pathsep.join(filter(None, [str(PLUGINS),
-                                                        os.environ.get("PYTHONPATH")])),
-               LLE_SERVICE_ENV_PLUGINS="lle_test_envs")
+               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
     return env
 
 
@@ -143,6 +142,10 @@ def faulty_sweep(ray_cluster, mlflow_s3_server, s3_server, tmp_path_factory):
             {"name": "ProbePendulum-v1",
              "options": {"pid_file": str(sigkill), "step_sleep_s": 0.03}},
         ]},
+        # Sampled, not only a grid: one configuration (tau drawn by Tune, seeded) that both
+        # trials run, through their faults and restores.
+        "search": {"num_samples": 1, "seed": 0,
+                   "space": {"sac.tau": {"loguniform": [0.002, 0.02]}}},
         "checkpoint": {"every_iterations": 1},
         "max_failures": 1,
     }))
@@ -174,6 +177,7 @@ def faulty_sweep(ray_cluster, mlflow_s3_server, s3_server, tmp_path_factory):
     client, found = runs(mlflow_s3_server.uri, name)
     by_file = {Path(r.data.params["env.options.pid_file"]).name: r for r in found}
     return {"name": name, "job": job, "sweep_id": sweep_id, "output": output, "client": client,
+            "file": sweep,
             "runs": found, "write_kill": by_file.get("write-kill.pids"),
             "sigkill": by_file.get("sigkill.pids"), "victim": victim,
             "write_kill_pids": write_kill, "sigkill_pids": sigkill, "tmp": tmp}
@@ -185,6 +189,20 @@ def test_one_finished_mlflow_run_per_trial(faulty_sweep):
     assert {r.info.status for r in runs_} == {"FINISHED"}
     assert "Trial status: 2 TERMINATED" in faulty_sweep["output"]
     assert len({r.data.tags["trial_id"] for r in runs_}) == 2
+
+
+def test_the_sampled_configuration_ran_on_the_cluster(faulty_sweep):
+    """The job's trials ran with the value the file's seed draws (what this machine draws
+    from the same file), tagged and logged as a param, kept through their restores."""
+    from lle_service.config import load_config
+    from lle_service.orchestration.sweep.search import random_configs
+
+    (draw,) = random_configs(load_config(faulty_sweep["file"], check_resources=False))
+    for run in faulty_sweep["runs"]:
+        assert json.loads(run.data.tags["sampled.sac.tau"]) == draw["sac.tau"]
+        assert float(run.data.params["sac.tau"]) == draw["sac.tau"]
+        assert run.data.tags["search.algorithm"] == "random"
+    assert len({r.data.tags["search.config_id"] for r in faulty_sweep["runs"]}) == 1
 
 
 def test_status_and_logs_of_the_sweeps_job(faulty_sweep, ray_cluster, tmp_path):

@@ -1,5 +1,5 @@
-"""RunTracker's metric queue against a real `mlflow server` that goes down and comes back
-(issue 14): logging never raises or waits while the server is away within the retry budget,
+"""RunTracker's metric queue against a real `mlflow server` that goes down and comes back:
+logging never raises or waits while the server is away within the retry budget,
 every row arrives once and in order when it is back, and past the budget the next log call
 fails with one line naming the rows that were not logged."""
 

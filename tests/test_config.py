@@ -98,10 +98,11 @@ def test_every_shipped_config_validates():
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: many}\n", "stop.env_steps",
          "valid integer"),
         ("env: NotAnEnv-v0\nmethod: sac\nstop: {env_steps: 6000}\n", "env.name",
-         "known: "),
+         "known environments: "),
+        # Built-in and installed names (the test install adds the example's sac_inverse*).
         ("env: Pendulum-v1\nmethod: sac_magic\nstop: {env_steps: 6000}\n", "method",
-         "allowed: concat, mlp_fusion, no_regularizer, sac, sac_dbc, sac_lle, "
-         "sac_lle_joint, sac_next, sac_recon, sac_reward, sac_spr, scalar_gate"),
+         "unknown method 'sac_magic'; allowed: concat, mlp_fusion, no_regularizer, sac, "
+         "sac_dbc, "),
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: -5}\n", "stop.env_steps",
          "greater than 0"),
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: 6000}\n"
@@ -113,7 +114,7 @@ def test_every_shipped_config_validates():
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: 6000}\nprotocol: fastest\n",
          "protocol", "allowed: robosuite, default"),
         ("env: {name: Lift, options: {robto: UR5e}}\nmethod: sac\nstop: {env_steps: 6000}\n",
-         "env", "options.robto"),
+         "env.options.robto", "Extra inputs"),
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: 6000}\nlle: {w_solver: svd}\n",
          "lle.w_solver", "'gradient_descent' or 'closed_form'"),
         ("env: Pendulum-v1\nmethod: sac\n", "stop", "Field required"),

@@ -1,4 +1,4 @@
-"""Where the learner runs (issue 13 part 3: ``sac.device``): the placement logic on a CPU
+"""Where the learner runs (``sac.device``): the placement logic on a CPU
 machine with faked CUDA device counts, and, only where CUDA exists, a short SAC-LLE training
 with the learner on the GPU and the env runner acting on the CPU."""
 

@@ -1,6 +1,9 @@
 """Tests of the environment registry (lle_service.envs, docs/design.md §6).
 
-Real environments throughout (robosuite Lift included; ~1-2 s per Lift construction).
+Real environments throughout (robosuite Lift included; ~1-2 s per Lift construction); every
+robosuite task is built once with its default robot(s) and compared with the measured table
+(lle_service/envs/robosuite_dims.json). Gymnasium ids: tests/test_gymnasium_ids.py; installed
+env plugins: tests/test_env_plugins.py.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from lle_service.envs import (
+    BUILTIN_ENV_NAMES,
     ENV_REGISTRY,
     EnvSpec,
     UnknownEnvironmentError,
@@ -40,6 +44,15 @@ ROBOSUITE_OBS_DIMS = {
     "PickPlaceMilk": 64, "PickPlaceCereal": 64,
 }  # fmt: skip
 ROBOSUITE_TASKS = list(ROBOSUITE_OBS_DIMS)
+# The tasks added beside those twelve (every other task robosuite 1.5.2 ships), measured:
+# (obs dim, action dim) with the default robot(s). Wipe's wiping tool and TwoArmPegInHole's peg
+# and hole replace the grippers: 6 actions per arm, proprio-state 46 instead of 50 (no gripper
+# joints; Wipe 47: robosuite adds its tool's contact flag).
+NEW_ROBOSUITE_DIMS = {
+    "Door": (64, 7), "Wipe": (55, 6), "ToolHang": (94, 7),
+    "TwoArmLift": (119, 14), "TwoArmPegInHole": (109, 12), "TwoArmHandover": (116, 14),
+    "TwoArmTransport": (141, 14),
+}  # fmt: skip
 
 # check_env warnings that are not ours to fix: gymnasium.make wraps its envs (TimeLimit, ...), and
 # Pendulum / InvertedPendulum declare their stock torque ranges ([-2, 2], [-3, 3]), which check_env
@@ -90,11 +103,13 @@ def robosuite_task(request):
 def test_registry_contents_and_specs():
     assert set(GYM_ENVS + ROBOSUITE_TASKS) <= set(known_env_names())
     assert [n for n in known_env_names() if get_env_spec(n).family == "robosuite"] == (
-        ROBOSUITE_TASKS
+        ROBOSUITE_TASKS + list(NEW_ROBOSUITE_DIMS)
     )
-    assert known_env_names() == list(ENV_REGISTRY)
-    for name, spec in ENV_REGISTRY.items():
-        assert isinstance(spec, EnvSpec) and spec.name == name
+    assert known_env_names() == list(ENV_REGISTRY)  # the built-ins, then installed plugins'
+    assert list(ENV_REGISTRY)[: len(BUILTIN_ENV_NAMES)] == list(BUILTIN_ENV_NAMES)
+    for name in BUILTIN_ENV_NAMES:
+        spec = ENV_REGISTRY[name]
+        assert isinstance(spec, EnvSpec) and spec.name == name and spec.package == "lle-service"
         assert spec.family in ("gymnasium", "robosuite", "dexgym")
         assert spec.description
         model = spec.options_model
@@ -304,7 +319,7 @@ def test_describe_every_env_is_cheap_and_has_the_cli_keys():
         """
         import json, sys
         from lle_service.envs import describe_env, known_env_names
-        rows = [describe_env(n) for n in known_env_names()]
+        rows = [describe_env(n, build=False) for n in known_env_names()]
         heavy = sorted(m for m in ("robosuite", "gymnasium_robotics") if m in sys.modules)
         sys.stdout.write(json.dumps({"rows": rows, "heavy": heavy}))
         """
@@ -317,7 +332,7 @@ def test_describe_every_env_is_cheap_and_has_the_cli_keys():
     assert result["heavy"] == []  # no simulator was imported, so none was started
     rows = result["rows"]
     assert [r["name"] for r in rows] == known_env_names()
-    keys = ["name", "family", "obs_dim", "action_dim", "horizon", "description"]
+    keys = ["name", "family", "package", "obs_dim", "action_dim", "horizon", "description"]
     assert all(list(r) == keys for r in rows)
 
 
@@ -325,6 +340,7 @@ def test_describe_gymnasium_env():
     assert describe_env("HalfCheetah-v5") == {
         "name": "HalfCheetah-v5",
         "family": "gymnasium",
+        "package": "lle-service",
         "obs_dim": 17,
         "action_dim": 6,
         "horizon": 1000,
@@ -412,6 +428,92 @@ def test_robosuite_single_object_variants_choose_the_object_from_the_seed():
                 e.close()
 
 
+# ---------------------------------------------------------------- the other robosuite tasks
+
+
+@pytest.mark.parametrize("name", list(NEW_ROBOSUITE_DIMS))
+def test_other_robosuite_task_builds_with_the_measured_dims(name):
+    """Each task beyond the twelve, built once with its default robot(s): its dims are the
+    table's (declared, so validation builds nothing), it steps, truncates at the horizon
+    unless the task itself ends (only Wipe's does) and reports a bool success flag."""
+    spec = get_env_spec(name)
+    assert (spec.obs_dim, spec.action_dim) == NEW_ROBOSUITE_DIMS[name]
+    env = make_env(name, horizon=3, seed=0)
+    try:
+        _assert_spaces_ok(env)
+        assert (env.observation_space.shape[0], env.action_space.shape[0]) == (
+            NEW_ROBOSUITE_DIMS[name])
+        robots = env.raw_env.robots
+        assert len(robots) == (2 if name.startswith("TwoArm") else 1)
+        assert all(type(r.robot_model).__name__ == "Panda" for r in robots)
+        obs, _ = env.reset(seed=0)
+        _assert_obs_ok(env, obs)
+        for t in range(1, 4):
+            obs, reward, terminated, truncated, info = env.step(
+                np.zeros(env.action_space.shape, np.float32))
+            _assert_obs_ok(env, obs)
+            assert type(reward) is float and type(info["is_success"]) is bool
+            assert truncated is (t == 3) and (terminated is False or name == "Wipe")
+    finally:
+        env.close()
+
+
+def test_robosuite_dims_compose_for_other_robots_and_are_measured_otherwise():
+    """Other robots' dims come from the table (object-state for their arm layout + their
+    proprio-states and actions) and match a build; a task that fixes its grippers, or another
+    controller, is not declared, so describe_env builds it."""
+    cases = [("Lift", {"robot": "UR5e"}, (63, 7)),  # UR5e 53: 6 joints x 5, eef 11, gripper 6 + 6
+             ("TwoArmLift", {"robots": ["UR5e", "Jaco"]}, (19 + 53 + 58, 14))]
+    for name, options, dims in cases:
+        spec = get_env_spec(name)
+        assert spec.declared_shape(spec.validate_options(options)) == dims
+        env = make_env(name, options, horizon=2, seed=0)
+        try:
+            assert (env.observation_space.shape[0], env.action_space.shape[0]) == dims
+        finally:
+            env.close()
+    for name, options in (("Wipe", {"robot": "UR5e"}),
+                          ("Lift", {"controller": "OSC_POSITION"})):
+        spec = get_env_spec(name)
+        assert spec.declared_shape(spec.validate_options(options)) is None
+    described = describe_env("Lift", {"controller": "OSC_POSITION"}, horizon=2)
+    assert (described["obs_dim"], described["action_dim"]) == (60, 4)  # position 3 + gripper
+
+
+def test_robosuite_options_are_checked_against_the_table():
+    """Robots, controllers and two-arm configurations are validated before anything is
+    built, against what robosuite 1.5.2 offers (robosuite_dims.json)."""
+    from lle_service.envs.robosuite_envs import dims_table
+
+    lift = get_env_spec("Lift").options_model
+    for field, value in (("robot", "Pandaa"), ("controller", "OSC"),
+                         ("controller", "JOINT_VELOCITY")):
+        with pytest.raises(pydantic.ValidationError, match="allowed: ") as excinfo:
+            lift.model_validate({field: value})
+        assert excinfo.value.errors()[0]["loc"] == (field,)
+    assert set(dims_table()["controllers"]) == {"BASIC", "HYBRID_MOBILE_BASE", "WHOLE_BODY_IK"}
+    assert set(dims_table()["arm_controllers"]) == {
+        "JOINT_POSITION", "JOINT_TORQUE", "OSC_POSITION", "OSC_POSE", "IK_POSE"}
+    assert {"Panda", "Sawyer", "IIWA", "Jaco", "Kinova3", "UR5e", "Baxter"} <= set(
+        dims_table()["robots"])
+    two_arm = get_env_spec("TwoArmLift").options_model
+    defaults = two_arm()
+    assert (defaults.robots, defaults.env_configuration, defaults.obs_keys) == (
+        ["Panda", "Panda"], "opposed",
+        ["object-state", "robot0_proprio-state", "robot1_proprio-state"])
+    baxter = two_arm.model_validate({"robots": ["Baxter"]})
+    assert (baxter.env_configuration, baxter.obs_keys) == (
+        "single-robot", ["object-state", "robot0_proprio-state"])
+    for options, loc in (({"robots": ["Panda"]}, "robots"),
+                         ({"robots": ["Panda"] * 3}, "robots"),
+                         ({"env_configuration": "single-robot"}, "env_configuration"),
+                         ({"robots": ["Baxter"], "env_configuration": "parallel"},
+                          "env_configuration")):
+        with pytest.raises(pydantic.ValidationError) as excinfo:
+            two_arm.model_validate(options)
+        assert [e["loc"] for e in excinfo.value.errors()] == [(loc,)], options
+
+
 # ---------------------------------------------------------------- the documented dims table
 
 
@@ -429,14 +531,16 @@ def _documented_dims() -> dict[str, tuple[str, int, int, int]]:
 
 def test_docs_table_lists_every_registered_env_with_its_dims():
     documented = _documented_dims()
-    assert sorted(documented) == sorted(known_env_names())
-    for name in known_env_names():
+    assert sorted(documented) == sorted(BUILTIN_ENV_NAMES)
+    for name in BUILTIN_ENV_NAMES:
         row = describe_env(name)
         assert documented[name] == (
             row["family"], row["obs_dim"], row["action_dim"], row["horizon"]
         ), name
     for name, obs_dim in ROBOSUITE_OBS_DIMS.items():
         assert documented[name][1] == obs_dim
+    for name, (obs_dim, action_dim) in NEW_ROBOSUITE_DIMS.items():
+        assert documented[name][1:3] == (obs_dim, action_dim)
 
 
 # ---------------------------------------------------------------- robosuite Lift

@@ -8,8 +8,9 @@
 * a sweep whose driver is SIGKILLed resumes with `--resume` (a trial that had finished is not
   run again), and a second `--resume` finds nothing to do.
 
-The sweeps run as `lle-service sweep` subprocesses (their own in-process Ray), so the test
-env plugin reaches every Ray worker through the environment. The faults of a multi-node
+The sweeps run as `lle-service sweep` subprocesses (their own in-process Ray); the test env
+plugin is an installed package (tests/plugins/lle_test_envs) every Ray worker finds by its
+entry point. The faults of a multi-node
 cluster (a lost node, a SIGKILLed trial process, a kill during a checkpoint write, an MLflow
 outage) are in tests/test_cluster.py.
 """
@@ -35,7 +36,6 @@ from lle_service.config import Experiment
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[1]
-PLUGINS = Path(__file__).resolve().parent / "plugins"
 
 TINY = {
     "protocol": {"preset": "default", "learning_starts": 200, "batch_size": 32},
@@ -48,9 +48,7 @@ TINY = {
 
 def sweep_env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "MLFLOW_TRACKING_URI")}
-    env.update(PYTHONPATH=os.pathsep.join(filter(None, [str(PLUGINS), env.get("PYTHONPATH")])),
-               LLE_SERVICE_ENV_PLUGINS="lle_test_envs", RAY_DISABLE_USAGE_STATS="1",
-               PYTHONUNBUFFERED="1")
+    env.update(RAY_DISABLE_USAGE_STATS="1", PYTHONUNBUFFERED="1")
     return env
 
 

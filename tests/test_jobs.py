@@ -155,7 +155,7 @@ def test_status_without_the_token_or_with_a_wrong_one_sends_nothing(ray_head_clu
     """What a client without the right token gets (submit, status and logs with it: the
     module docstring)."""
     head = ray_head_cluster
-    # Without a token nothing is sent (issue 12, part 6): one line.
+    # Without a token nothing is sent: one line.
     res = lle("status", "nope", "--address", head["address"],
               env=client_env(tmp_path, None), cwd=tmp_path, timeout=120)
     assert res.returncode == 2 and "no Ray auth token found" in res.stderr, (

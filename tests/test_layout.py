@@ -80,9 +80,16 @@ def offenders(package: str, forbidden: tuple[str, ...]) -> dict[str, list[str]]:
                                 "lle_service.orchestration", "lle_service.report",
                                 "lle_service.cli", "lle_service.tracking", "rllib_models",
                                 "torch", "ray", "mlflow", "matplotlib", "robosuite", "mujoco")),
-    # The report sits beside orchestration: neither imports the other.
-    ("lle_service.orchestration", ("lle_service.report",)),
-    ("lle_service.report", ("lle_service.orchestration", "lle_service.builder")),
+    # Plugin discovery is read by the config layer and every --help: stdlib only.
+    ("lle_service.plugins", ("lle_service.config", "lle_service.envs", "lle_service.builder",
+                             "lle_service.orchestration", "lle_service.report",
+                             "lle_service.cli", "rllib_models", "torch", "ray", "mlflow",
+                             "pydantic", "matplotlib")),
+    # The report sits beside orchestration: neither imports the other, nor the command line
+    # above them (a helper their command modules need lives below: lle_service.console).
+    ("lle_service.orchestration", ("lle_service.report", "lle_service.cli")),
+    ("lle_service.report", ("lle_service.orchestration", "lle_service.builder",
+                            "lle_service.cli")),
 ])
 def test_imports_run_one_way(package, forbidden):
     if not (REPO / package.replace(".", "/")).is_dir():
@@ -100,6 +107,13 @@ def test_the_lle_maths_imports_only_torch_and_the_standard_library():
         found = {m.split(".")[0] for m in imports_of(REPO / "rllib_models" / name)}
         third_party = found - set(sys.stdlib_module_names) - {"__future__"}
         assert third_party <= allowed_third_party, (name, third_party)
+
+
+def test_the_console_helpers_import_only_the_standard_library():
+    # Command modules import lle_service.console at module level: anything more would load
+    # on every `--help`, and a layer it imported could not import it back.
+    found = {m.split(".")[0] for m in imports_of(REPO / "lle_service" / "console.py")}
+    assert found - set(sys.stdlib_module_names) - {"__future__"} == set(), found
 
 
 def test_every_module_says_what_it_owns():
@@ -131,9 +145,12 @@ def heavy_modules_after(argv: list[str]) -> tuple[int, list[str], str]:
 
 @pytest.mark.parametrize("argv", [
     ["--help"],
-    *[[name, "--help"] for name in ("train", "validate", "envs", "sweep", "submit", "status",
-                                    "logs", "report", "attention", "references")],
+    *[[name, "--help"] for name in ("train", "validate", "envs", "methods", "sweep", "submit",
+                                    "status", "logs", "report", "attention", "references")],
     ["validate", "tune_configs/quickstart.yaml", "tune_configs/paper_dexgym.yaml"],
+    # An installed method's plugin (the Makefile's test install) loads its spec only.
+    ["methods"],
+    ["validate", "examples/inverse_dynamics/pendulum_sweep.yaml"],
 ])
 def test_help_and_validate_import_no_heavy_library(argv):
     rc, heavy, output = heavy_modules_after(argv)

@@ -1,4 +1,4 @@
-"""SAC-LLE learns (issue 15 part 4): the LLE updates shape the embedding on a trajectory with
+"""SAC-LLE learns: the LLE updates shape the embedding on a trajectory with
 real structure, and SAC-LLE with the default LLE settings solves Pendulum-v1."""
 
 from __future__ import annotations

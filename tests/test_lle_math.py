@@ -235,7 +235,7 @@ def test_stable_step_is_half_the_inverse_largest_eigenvalue_of_the_projected_gra
 
 
 def test_normalised_gradient_descent_is_scale_free_and_lr_w_decides_the_step():
-    """Issue 13: on the raw Gram of unscaled data the stability cap decides every row's step,
+    """On the raw Gram of unscaled data the stability cap decides every row's step,
     so lr_W 1e-2 and 1e-1 compute the same W. Normalised per neighbourhood (the default), W
     no longer depends on the data's scale, the cap never binds at lr_W <= 0.5 / K_valid, and
     a larger lr_W gets closer to the exact minimiser in the same 100 steps."""

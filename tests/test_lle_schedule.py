@@ -1,4 +1,4 @@
-"""The LLE update interval's unit (issue 13 part 5; docs/design.md §4): counted in SAC updates
+"""The LLE update interval's unit (docs/design.md §4): counted in SAC updates
 (the paper's Algorithm 1, the default) or in env steps, under both protocol presets, in the
 pure schedule and in the RLlib algorithm."""
 

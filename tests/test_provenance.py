@@ -1,4 +1,4 @@
-"""Provenance tags (issue 15): the commit and dirty flag of a checkout (asked of git by the
+"""Provenance tags: the commit and dirty flag of a checkout (asked of git by the
 test itself), of a staged copy without .git (the record `lle-service submit` writes), of a
 copy with neither ("unknown", never an error); the installed versions against the packages'
 own ``__version__``; the tags on a real MLflow run and on a restored run whose code changed."""

@@ -9,6 +9,7 @@ provenance, writes PNG + SVG figures; and one report on real checkpoints."""
 from __future__ import annotations
 
 import csv
+import html
 import json
 import math
 import re
@@ -460,6 +461,55 @@ def test_the_page_prints_the_provenance_of_the_aggregated_runs(synthetic):
     assert COMMIT in page and "MIXED PROVENANCE" not in page
 
 
+def test_the_page_opens_with_the_answer(synthetic):
+    """The summary comes first (right under the title), before every detail section: per env
+    every variant's IQM and mean with their CIs, the normalised aggregates across envs, the
+    probabilities of improvement, the small-n warning and the main figures; then links to
+    the details, the provenance and run lists among the last."""
+    out = synthetic["out"]
+    page = (out / "index.html").read_text()
+    anchors = re.findall(r'<h2 id="([^"]+)">', page)
+    assert anchors[0] == "summary"
+    assert anchors.index("learning_curves") < anchors.index("provenance")
+    assert {"runs", "references_normalisation", "definitions"} <= set(anchors)
+    start = page.index('<h2 id="summary">')
+    summary = page[start:page.index("<h2", start + 1)]
+    assert page.index("<h1>") < start and page[:start].count("<table>") == 0
+
+    def cells(*values: str) -> str:
+        return "".join(f"<td>{html.escape(v)}</td>" for v in values)
+
+    def ci(row: dict[str, str], name: str) -> str:
+        return " ".join((f"{float(row[name]):.4g}", f"[{float(row[name + '_ci_low']):.4g},",
+                         f"{float(row[name + '_ci_high']):.4g}]"))
+
+    per_env = read_csv(out / "tables" / "final_scores_per_env.csv")
+    assert len(per_env) == sum(len(envs) for envs in METHOD_ENVS.values())
+    for row in per_env:  # the numbers the tests above check against independent ones
+        normalised_mean = f"{float(row['normalized_mean']):.4g}" if row["normalized_mean"] else "-"
+        assert cells(row["env"], row["variant"], row["n"], f"{BUDGET:,}", ci(row, "iqm"),
+                     ci(row, "mean"), normalised_mean) in summary, row
+    assert cells("EnvA", "sac_lle", "5", "10,000") + "<td>51 [" in summary  # IQM 51
+    assert '<tr class="small-n">' + cells("EnvA", "concat", "2") in summary
+    for row in read_csv(out / "tables" / "aggregates.csv"):
+        assert cells(row["variant"], row["env_names"], row["runs_per_env"], ci(row, "iqm"),
+                     ci(row, "mean"), ci(row, "optimality_gap")) in summary, row
+    for row in read_csv(out / "tables" / "probability_of_improvement.csv"):
+        p = " ".join((f"{float(row['probability_of_improvement']):.4g}",
+                      f"[{float(row['ci_low']):.4g},", f"{float(row['ci_high']):.4g}]"))
+        assert cells(f"P({row['x']} > {row['y']})", row["envs"],
+                     f"{row['runs_x']} vs {row['runs_y']}", p, row["warning"]) in summary
+    assert "<td>0.84 [" in summary  # P(sac_lle > sac), the pair count above
+    assert ('<p class="warn">Fewer than 5 runs: concat across envs, concat on EnvA.'
+            in summary)
+    figures = re.findall(r'<img src="([^"]+)"', summary)
+    assert figures == [f"figures/curves_{env}_eval_episode_return_mean.png"
+                       for env in ("EnvA", "EnvB", "EnvC")] + [
+        "figures/probability_of_improvement.png", "figures/aggregates.png"]
+    contents = re.search(r'<nav class="contents">(.*?)</nav>', page).group(1)
+    assert re.findall(r'href="#([^"]+)"', contents) == anchors[1:]
+
+
 def test_every_figure_is_a_150_dpi_png_with_an_svg(synthetic):
     out = synthetic["out"]
     expected = [
@@ -486,7 +536,7 @@ def test_every_figure_is_a_150_dpi_png_with_an_svg(synthetic):
 
 
 def test_report_is_logged_as_a_report_run_in_its_own_experiment(synthetic):
-    """Issue 11 part 3: report runs do not mix with the trials; they go to <name>-reports."""
+    """Report runs do not mix with the trials; they go to <name>-reports."""
     client = synthetic["client"]
     report_filter = "tags.`lle_service.report` = '1'"
     assert client.search_runs([synthetic["experiment_id"]], filter_string=report_filter) == []
@@ -497,6 +547,12 @@ def test_report_is_logged_as_a_report_run_in_its_own_experiment(synthetic):
     run_id = runs[0].info.run_id
     logged = {a.path for a in client.list_artifacts(run_id, "report")}
     assert {"report/index.html", "report/figures", "report/tables"} <= logged
+    # MLflow's UI opens it on its runs table (the link `report` prints; see
+    # tests/test_training.py), whose column tells report runs apart: what each was made of.
+    assert reports.tags["mlflow.experimentKind"] == "custom_model_development"
+    view = json.loads(reports.tags["mlflow.sharedViewState.lle-service"])
+    assert json.loads(view["state"])["selectedColumns"] == ["tags.`lle_service.report.source`"]
+    assert runs[0].data.tags["lle_service.report.source"] == f"experiment '{EXPERIMENT}'"
 
 
 def test_compute_table_has_the_medians_and_the_hardware(synthetic):

@@ -1,4 +1,4 @@
-"""Loading a checkpoint runs no one else's code (issue 12, part 3).
+"""Loading a checkpoint runs no one else's code (docs/security.md).
 
 A real SAC-LLE checkpoint is trained, then every RLlib pickle in it (and in its MLflow
 artifact) is replaced by a pickle whose unpickling creates a canary file. The test first

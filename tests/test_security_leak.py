@@ -1,4 +1,4 @@
-"""Secrets are never written or printed (issue 12, part 2).
+"""Secrets are never written or printed (docs/security.md).
 
 A distinctive password is planted in the tracking URI (as a flag, in MLFLOW_TRACKING_URI, and
 in a config file, which is refused)
@@ -185,7 +185,7 @@ def _leak_test(auth_mlflow, head, token, public, secret_uri, work, tmp_path, ray
     checkpoint = Path(summary["checkpoint"])
     assert f"at {public}" in res.stdout  # the public URI is what is shown
 
-    # A config file with the password in tracking.uri: a config error (part 1) pointing to
+    # A config file with the password in tracking.uri: a config error pointing to
     # the environment variables, before anything starts; the password is not echoed.
     in_file = work / "with_password.yaml"
     in_file.write_text(yaml.safe_dump({**TINY, "method": "sac", "seed": 0,

@@ -1,5 +1,5 @@
-"""In-process Ray listens on loopback only and never joins a cluster it finds (issue 12,
-part 6); `submit`, `status` and `logs` never send the token unauthenticated or in clear
+"""In-process Ray listens on loopback only and never joins a cluster it finds;
+`submit`, `status` and `logs` never send the token unauthenticated or in clear
 text to another host.
 
 The Ray checks run `init_ray` in a fresh interpreter (the test process may already hold a

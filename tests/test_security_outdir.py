@@ -1,5 +1,5 @@
-"""`report --out` and `attention --out` never delete what they did not write (issue 12,
-part 4): the staging/manifest rules of ``lle_service.report.output``, and the commands."""
+"""`report --out` and `attention --out` never delete what they did not write:
+the staging/manifest rules of ``lle_service.report.output``, and the commands."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Credentials in tracking URIs (issue 12, part 2): redaction of nasty URIs, moving
+"""Credentials in tracking URIs: redaction of nasty URIs, moving
 credentials into MLflow's environment variables, and the tracking server check.
 
 The expected redactions are written out by hand: the table is the specification.

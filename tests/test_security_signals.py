@@ -1,4 +1,4 @@
-"""SIGINT / SIGTERM / SIGKILL of `train` and `sweep` (issue 12, part 5), on the real command
+"""SIGINT / SIGTERM / SIGKILL of `train` and `sweep`, on the real command
 line in its own process: a clean stop with a checkpoint, the MLflow run KILLED, exit 130 /
 143 with one line, no traceback, no native stack dump, no Ray process left; a SIGINT that
 was ignored at start (nohup, `cmd &`) stays ignored; after SIGKILL the next `train` marks the

@@ -5,6 +5,7 @@ server."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import textwrap
@@ -16,8 +17,9 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 from lle_service.config import Experiment, Sweep, load_config
-from lle_service.config.methods import METHODS
+from lle_service.config.methods import BUILTIN_METHODS
 from lle_service.orchestration.sweep.driver import run_sweep
+from lle_service.orchestration.sweep.progress import TABLE_WIDTH, trial_table
 from lle_service.orchestration.sweep.specs import (
     point_experiment,
     trial_experiment,
@@ -71,7 +73,7 @@ def test_every_sweep_file_validates_with_the_cli():
     assert res.stdout.count("OK ") == len(files)
     for name in ("quickstart.yaml", "quickstart_sweep.yaml", "paper_robosuite.yaml",
                  "paper_dexgym.yaml", "fusion_ablation.yaml", "regularizer_ablation.yaml",
-                 "sensitivity_lift.yaml"):
+                 "sensitivity_lift.yaml", "tune_sac_lift.yaml", "sensitivity_sampled.yaml"):
         assert (CONFIGS / name).exists(), name
     assert isinstance(load_config(CONFIGS / "quickstart.yaml"), Experiment)  # `train` file
 
@@ -92,7 +94,7 @@ def test_quickstart_sweep_is_two_methods_by_two_seeds_on_pendulum():
 def test_paper_sweeps_cover_every_method_and_ten_seeds(name, envs, protocol):
     sweep = sweep_file(name)
     experiments = sweep.expand()
-    assert set(sweep.grid.method) == set(METHODS), "every method of lle_service/methods.py"
+    assert set(sweep.grid.method) == set(BUILTIN_METHODS), "every built-in method"
     assert sweep.grid.seed == PAPER_SEEDS
     assert {e.protocol.preset for e in experiments} == {protocol}
     names = {e.env.name for e in experiments}
@@ -103,7 +105,7 @@ def test_paper_sweeps_cover_every_method_and_ten_seeds(name, envs, protocol):
         assert {n.split("Catch")[0] for n in names} == {"Block", "Egg", "Pen"}
         assert {"CatchOverarm", "CatchUnderarm"} == {
             "Catch" + n.split("Catch")[1].removesuffix("-v0") for n in names}
-    assert len(experiments) == len(names) * len(METHODS) * 10
+    assert len(experiments) == len(names) * len(BUILTIN_METHODS) * 10
 
 
 def test_ablation_and_sensitivity_sweeps():
@@ -116,7 +118,7 @@ def test_ablation_and_sensitivity_sweeps():
     assert {e.env.name for e in experiments} == {"Lift"}
     assert {e.method for e in experiments} == {"sac_lle"}
     varied = {path for variant in sensitivity.grid.variants for path in variant}
-    # Only settings that change the computation (issue 13: eps_w / eps_z never do at the
+    # Only settings that change the computation (eps_w / eps_z never do at the
     # paper's values, benchmarks/lle_solver.py); lr_w does under the base's GD solver.
     assert varied == {"lle.window", "lle.lr_z", "lle.lr_w"}
     assert all(e.lle.w_solver == "gradient_descent" for e in experiments)
@@ -202,18 +204,78 @@ def test_bad_sweep_fails_before_any_trial_starts(tmp_path):
 
 
 # --------------------------------------------------------------------------------------
+# The console's trial table
+# --------------------------------------------------------------------------------------
+
+TABLE_HEADER = ["trial", "status", "env steps", "train return", "eval return", "env steps/s"]
+
+
+def cells(line: str) -> list[str]:
+    """The non-blank cells of a table line (columns are two or more spaces apart)."""
+    return re.split(r"\s{2,}", line.strip())
+
+
+def trial_tables(console: str, trials: int) -> list[list[str]]:
+    """Every trial table printed on ``console``: its header and one line per trial."""
+    lines = console.splitlines()
+    return [lines[i:i + 1 + trials] for i, line in enumerate(lines)
+            if line.startswith("trial ") and line.rstrip().endswith("env steps/s")]
+
+
+def test_trial_table_leaves_what_is_not_measured_blank_and_fits_the_width():
+    long_name = "Lift-sac_lle-s9" + "".join(f"-lle.axis{i}=0.001" for i in range(8)) + "-end"
+    lines = trial_table([
+        ("Pendulum-v1-sac-s0", "PENDING", {}),
+        ("Pendulum-v1-sac_lle-s0", "RUNNING", {  # before its first evaluation
+            "timesteps_total": 500, "episode_reward_mean": -1306.844,
+            "eval_return": float("nan"), "env_steps_per_s": 483.1, "done_training": False}),
+        (long_name, "TERMINATED", {
+            "timesteps_total": 1_000_000, "episode_reward_mean": None,
+            "eval_return": -130.456, "env_steps_per_s": 12.0}),
+    ])
+    header, pending, running, done = lines
+    assert cells(header) == TABLE_HEADER
+    assert all(len(line) <= TABLE_WIDTH for line in lines), lines
+    assert cells(pending) == ["Pendulum-v1-sac-s0", "PENDING"]
+    assert cells(running) == ["Pendulum-v1-sac_lle-s0", "RUNNING", "500", "-1306.84", "483.1"]
+    column = header.index("eval return")
+    assert running[column:column + len("eval return")].strip() == ""  # blank, not nan
+    # A name too long for the width keeps its start and end; no train return yet: blank.
+    name, status, *numbers = cells(done)
+    assert len(long_name) > TABLE_WIDTH and "..." in name
+    assert name.startswith("Lift-sac_lle-s9-lle.axis0") and name.endswith("axis7=0.001-end")
+    assert (status, numbers) == ("TERMINATED", ["1,000,000", "-130.46", "12.0"])
+    assert "nan" not in "\n".join(lines).lower()
+
+
+def test_a_running_sweeps_table_shows_the_running_trials_first_in_grid_order():
+    from types import SimpleNamespace
+
+    from lle_service.orchestration.sweep.progress import shown_trials
+
+    statuses = ["TERMINATED"] * 5 + ["RUNNING", "ERROR", "RUNNING"] + ["PENDING"] * 30
+    trials = [SimpleNamespace(trial_id=f"abc_{i:05d}", status=status)
+              for i, status in enumerate(statuses)]
+    shown = shown_trials(trials, max_rows=6)
+    # Both running, the failed one, then the first finished ones; no pending one fits.
+    assert [t.trial_id for t in shown] == [f"abc_{i:05d}" for i in (0, 1, 2, 5, 6, 7)]
+    assert shown_trials(trials[:6], max_rows=6) == trials[:6]
+
+
+# --------------------------------------------------------------------------------------
 # A real sweep
 # --------------------------------------------------------------------------------------
 
 
 @pytest.mark.integration
 def test_sweep_runs_four_trials_with_one_tagged_mlflow_run_each(
-    ray_local, mlflow_server, in_tmp_cwd
+    ray_local, mlflow_server, in_tmp_cwd, capfd
 ):
     sweep = tiny_sweep("test-sweep-4")
     lines: list[str] = []
     result = run_sweep(sweep, tracking_uri=mlflow_server, storage=str(in_tmp_cwd / "tune"),
                        say=lines.append)
+    console = capfd.readouterr().out
     assert result.ok, result.trials
     assert len(result.trials) == 4
     assert {t["status"] for t in result.trials} == {"TERMINATED"}
@@ -225,6 +287,10 @@ def test_sweep_runs_four_trials_with_one_tagged_mlflow_run_each(
     assert {r.info.run_id for r in runs} == {t["mlflow_run_id"] for t in result.trials}
     assert {(r.data.tags["method"], r.data.tags["seed"]) for r in runs} == {
         ("sac", "0"), ("sac", "1"), ("sac_lle", "0"), ("sac_lle", "1")}
+    # The link the sweep's summary prints: MLflow's UI on these runs, in the service's view.
+    assert result.mlflow_ui == (f"{mlflow_server}/#/experiments/{runs[0].info.experiment_id}"
+                                "/runs?workflowType=machine_learning"
+                                "&viewStateShareKey=lle-service")
     client = MlflowClient(tracking_uri=mlflow_server)
     for run in runs:
         tags = run.data.tags
@@ -232,7 +298,7 @@ def test_sweep_runs_four_trials_with_one_tagged_mlflow_run_each(
         assert tags["sweep_id"] == result.sweep_id and tags["env"] == "Pendulum-v1"
         assert tags["trial_id"] in {t["trial_id"] for t in result.trials}
         assert run.data.params["stop.env_steps"] == "400"
-        # Issue 15: sweep trials carry the provenance tags (the trial's commit = this checkout's).
+        # Sweep trials carry the provenance tags (the trial's commit = this checkout's).
         assert tags["provenance.git_commit"] == subprocess.run(
             ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True,
             check=True).stdout.strip()
@@ -260,3 +326,62 @@ def test_sweep_runs_four_trials_with_one_tagged_mlflow_run_each(
         state = json.loads((checkpoints[-1] / "trial_state.json").read_text())
         assert state["trial_id"] == trial_id
         assert state["loop"]["steps"] >= 400  # the final checkpoint, after the last step
+        # The bookkeeping the console leaves out stays in the trial's Tune results.
+        last = json.loads((folder / "result.json").read_text().splitlines()[-1])
+        assert last["overhead/train_s"] > 0 and last["overhead/build_s"] > 0
+        assert last["mlflow_run_id"] in {r.info.run_id for r in runs}
+
+    # The console: Tune's trial table, no per-trial boxes of bookkeeping.
+    for word in ("overhead/", "mlflow_run_id", "done_training", "started with configuration"):
+        assert word not in console, (word, console[-4000:])
+    tables = trial_tables(console, trials=4)
+    assert tables, console[-4000:]
+    labels = {t["trial"] for t in result.trials}
+    for table in tables:
+        assert cells(table[0]) == TABLE_HEADER, table
+        assert all(len(line) <= TABLE_WIDTH for line in table), table
+        assert "nan" not in "\n".join(table).lower(), table  # blank before an evaluation
+        assert {cells(row)[0] for row in table[1:]} == labels, table
+    # The last one (the sweep has ended) shows every trial's final figures, which are the
+    # summary's.
+    by_label = {t["trial"]: t for t in result.trials}
+    for row in tables[-1][1:]:
+        name, status, steps, train, evaluation, speed = cells(row)
+        trial = by_label[name]
+        assert status == "TERMINATED"
+        assert int(steps.replace(",", "")) == trial["env_steps"]
+        assert float(train) == pytest.approx(trial["train_return"], abs=0.006)
+        assert float(evaluation) == pytest.approx(trial["eval_return"], abs=0.006)
+        assert float(speed) > 0
+
+
+@pytest.mark.integration
+def test_a_sweep_over_a_gymnasium_id_and_a_robosuite_task_beyond_the_first_twelve(
+        ray_local, mlflow_server, in_tmp_cwd):
+    """Two trials, one per env of the grid: gymnasium:Reacher-v5 (a Gymnasium id, resolved
+    again in its trial's process) and Door (a robosuite task beyond the original twelve),
+    300 env steps each; Door's success flag is logged, Reacher has none."""
+    sweep = Sweep.model_validate({
+        "name": "test-sweep-envs",
+        "base": {**TINY_BASE, "method": "sac", "stop": {"env_steps": 300},
+                 "protocol": {**TINY_BASE["protocol"], "horizon": 50}},
+        "grid": {"env": ["gymnasium:Reacher-v5", "Door"]},
+    })
+    result = run_sweep(sweep, tracking_uri=mlflow_server, storage=str(in_tmp_cwd / "tune"),
+                       say=lambda line: None)
+    assert result.ok, result.trials
+    assert {t["status"] for t in result.trials} == {"TERMINATED"}
+    mlflow.set_tracking_uri(mlflow_server)
+    runs = {r.data.tags["env"]: r for r in mlflow.search_runs(
+        experiment_names=["test-sweep-envs"], output_format="list")}
+    assert set(runs) == {"gymnasium:Reacher-v5", "Door"}
+    client = MlflowClient(tracking_uri=mlflow_server)
+    for env, run in runs.items():
+        assert run.info.status == "FINISHED" and run.data.params["env.name"] == env
+        steps = client.get_metric_history(run.info.run_id, "env_steps")
+        assert steps[-1].value >= 300
+        assert client.get_metric_history(run.info.run_id, "eval/episode_len_mean")[-1].value == 50
+    door = client.get_metric_history(runs["Door"].info.run_id, "eval/success_rate")
+    assert door and 0.0 <= door[-1].value <= 1.0
+    assert client.get_metric_history(runs["gymnasium:Reacher-v5"].info.run_id,
+                                     "eval/success_rate") == []

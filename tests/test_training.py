@@ -59,7 +59,7 @@ def test_sac_run_is_logged_to_mlflow_server_and_read_back(ray_local, mlflow_serv
     assert run.data.tags["hardware.cpu"]
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
                           text=True, check=True).stdout.strip()
-    assert run.data.tags["provenance.git_commit"] == head  # issue 15: provenance on every run
+    assert run.data.tags["provenance.git_commit"] == head  # provenance on every run
     assert run.data.tags["provenance.git_dirty"] in ("true", "false")
     assert run.data.tags["version.ray"] == "2.60.0"
     params = run.data.params
@@ -67,6 +67,17 @@ def test_sac_run_is_logged_to_mlflow_server_and_read_back(ray_local, mlflow_serv
     assert params["sac.encoder_hidden"] == "[64]"
     assert params["stop.env_steps"] == "1000"
     assert "tracking.uri" not in params
+    # The link `train` prints opens MLflow's UI on the experiment's runs table, in the saved
+    # view whose columns (test_the_experiment_... below) are what this run logged.
+    experiment = MlflowClient(tracking_uri=mlflow_server).get_experiment(
+        run.info.experiment_id)
+    assert result.mlflow_ui == (f"{mlflow_server}/#/experiments/{experiment.experiment_id}/runs"
+                                "?workflowType=machine_learning&viewStateShareKey=lle-service")
+    view = json.loads(experiment.tags["mlflow.sharedViewState.lle-service"])
+    logged = {"tags": run.data.tags, "metrics": run.data.metrics}
+    for column in json.loads(view["state"])["selectedColumns"]:
+        kind, key = column.split(".", 1)
+        assert key.strip("`") in logged[kind], column
 
     client = MlflowClient(tracking_uri=mlflow_server)
     history = client.get_metric_history(result.run_id, "train/episode_return_mean")
@@ -119,11 +130,65 @@ def test_cli_train_quickstart_defaults_to_sqlite_in_cwd(in_tmp_cwd):
     )
     assert res.returncode == 0, res.stderr[-3000:]
     assert "env steps 1,100/1,100" in res.stdout
-    assert json.loads(res.stdout[res.stdout.index("{"):])["updates"] == 100
+    summary = json.loads(res.stdout[res.stdout.index("{"):])
+    assert summary["updates"] == 100
     assert (in_tmp_cwd / "mlflow.db").exists()
     runs = search_runs(f"sqlite:///{in_tmp_cwd / 'mlflow.db'}", "quickstart")
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
     assert runs[0].info.artifact_uri.startswith((in_tmp_cwd / "mlartifacts").as_uri())
+    # No server: the link is where `mlflow ui` (the README's command) serves the file.
+    assert summary["mlflow_ui"] == (
+        f"http://127.0.0.1:5000/#/experiments/{runs[0].info.experiment_id}/runs"
+        "?workflowType=machine_learning&viewStateShareKey=lle-service")
+
+
+def test_the_experiment_opens_on_its_runs_table_in_mlflow_ui(mlflow_server):
+    """MLflow 3.18's UI opens every experiment in its GenAI view (traces, judges; the runs
+    a click away, without a metric column): its workflow switch decides, per browser, and
+    the URL parameter workflowType=machine_learning sets it. What the service stores in the
+    experiment it creates (or reuses): the saved view of the runs table that the link
+    opens (``viewStateShareKey``), in the form the UI's "Save view" writes and its loader
+    parses (a string name, a number createdAt, the table's state as a JSON string),
+    showing method, seed, env steps and the evaluation return first; and the runs kind
+    for UIs without that switch. benchmarks/ui_screenshots.py checks in Chromium that
+    the UI shows these columns."""
+    from lle_service.report.data import REPORT_VIEW
+    from lle_service.tracking import ensure_experiment, runs_table_url
+
+    client = MlflowClient(tracking_uri=mlflow_server)
+    experiment_id = ensure_experiment(client, "test-ui-view", description="trials")
+    tags = client.get_experiment(experiment_id).tags
+    assert tags["mlflow.experimentKind"] == "custom_model_development"
+    assert tags["mlflow.note.content"] == "trials"
+    view = json.loads(tags["mlflow.sharedViewState.lle-service"])
+    assert isinstance(view["name"], str) and isinstance(view["createdAt"], int)
+    state = json.loads(view["state"])
+    assert state["selectedColumns"][:4] == ["tags.`method`", "tags.`seed`",
+                                            "metrics.`env_steps`",
+                                            "metrics.`eval/episode_return_mean`"]
+    assert state["columnOrder"] == state["selectedColumns"]
+    assert set(state["columnWidths"]) == set(state["selectedColumns"])
+    assert runs_table_url(mlflow_server, experiment_id) == (
+        f"{mlflow_server}/#/experiments/{experiment_id}/runs"
+        "?workflowType=machine_learning&viewStateShareKey=lle-service")
+    # The link never carries a tracking URI's credentials.
+    assert runs_table_url("https://alice:s3cret@mlflow.example.org/", "7") == (
+        "https://mlflow.example.org/#/experiments/7/runs"
+        "?workflowType=machine_learning&viewStateShareKey=lle-service")
+
+    # Reused: a view the user saved over ours (the UI's "Update view") and a kind the user
+    # chose stay; a -reports experiment gets its own columns.
+    mine = json.dumps({"name": "mine", "createdAt": 1, "state": "{}"})
+    client.set_experiment_tag(experiment_id, "mlflow.sharedViewState.lle-service", mine)
+    client.set_experiment_tag(experiment_id, "mlflow.experimentKind", "genai_development")
+    assert ensure_experiment(client, "test-ui-view") == experiment_id
+    tags = client.get_experiment(experiment_id).tags
+    assert tags["mlflow.sharedViewState.lle-service"] == mine
+    assert tags["mlflow.experimentKind"] == "genai_development"
+    reports = client.get_experiment(ensure_experiment(client, "test-ui-view-reports",
+                                                      view=REPORT_VIEW))
+    state = json.loads(json.loads(reports.tags["mlflow.sharedViewState.lle-service"])["state"])
+    assert state["selectedColumns"] == ["tags.`lle_service.report.source`"]
 
 
 def test_sac_learns_pendulum(ray_local, in_tmp_cwd):
@@ -146,3 +211,28 @@ def test_sac_learns_pendulum(ray_local, in_tmp_cwd):
     result = train(exp, progress=None)
     assert result.final_eval_return is not None
     assert result.final_eval_return > -400, result.final_eval_return
+
+
+def test_a_gymnasium_robotics_task_by_its_id_trains_and_logs_its_success(
+        ray_local, mlflow_server, in_tmp_cwd):
+    """gymnasium:FetchReachDense-v4 (a Gymnasium id; gymnasium-robotics is imported on demand,
+    and validation builds it once in a child process) trains 300 env steps through RLlib: its
+    Dict observation flattened to 16 values, its float is_success logged as train/ and
+    eval/success_rate, like the built-in tasks' flag."""
+    exp = tiny_experiment(
+        env="gymnasium:FetchReachDense-v4",
+        protocol={"learning_starts": 200, "batch_size": 32},
+        sac={"feature_dim": 16, "encoder_hidden": [32], "actor_hidden": [32],
+             "critic_hidden": [32], "num_env_runners": 0},
+        stop={"env_steps": 300}, eval={"interval_env_steps": 0, "episodes": 2},
+        tracking={"experiment": "test-gymnasium-id", "log_every_env_steps": 100})
+    result = train(exp, tracking_uri=mlflow_server, progress=None)
+    assert result.env_steps >= 300 and result.num_updates >= 100
+    (run,) = search_runs(mlflow_server, "test-gymnasium-id")
+    assert run.info.status == "FINISHED"
+    assert run.data.tags["env"] == "gymnasium:FetchReachDense-v4"
+    client = MlflowClient(tracking_uri=mlflow_server)
+    for name in ("train/success_rate", "eval/success_rate"):
+        values = [m.value for m in client.get_metric_history(result.run_id, name)]
+        assert values and all(0.0 <= v <= 1.0 for v in values), name
+    assert client.get_metric_history(result.run_id, "eval/episode_len_mean")[-1].value == 50

@@ -1,4 +1,4 @@
-"""Issue 13's update levers compute what the plain update computed: one LLE-encoder forward
+"""The update's speed levers compute what the plain update computed: one LLE-encoder forward
 shared by the critic input and L_rec, one backward over losses with disjoint parameter sets,
 and the compiled loss functions."""
 
@@ -76,7 +76,7 @@ HP = SACHyperparameters(gamma=0.99, tau=0.1, policy_frequency=2, target_network_
 def test_one_forward_one_backward_equals_the_separate_steps(lambda_rec):
     """Six updates (three actor periods, three Polyak steps) from one state and RNG: the fused
     update (``sac_update`` with the LLE optimizer) leaves every parameter and every Adam
-    moment where the separate critic step + L_rec step (the update before issue 13) does."""
+    moment where the separate critic step + L_rec step (the update before the levers) does."""
     hp = SACHyperparameters(**{**vars(HP), "lambda_rec": lambda_rec})
     reference = make_module()
     fused = copy.deepcopy(reference)

@@ -1,5 +1,6 @@
 # The README's main job: one small SAC run on Pendulum-v1 (minutes on 2 CPU cores).
-# `lle-service train tune_configs/quickstart.yaml`; see lle_service/config.py for every field.
+# `lle-service train tune_configs/quickstart.yaml`; every field is documented in
+# lle_service/config/schema.py.
 env: Pendulum-v1
 method: sac
 protocol:

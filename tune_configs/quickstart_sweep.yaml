@@ -1,6 +1,6 @@
 # The README's main job: SAC vs SAC-LLE on Pendulum-v1, 2 seeds each (4 Ray Tune trials,
 # two at a time on 2 CPU cores). `lle-service sweep tune_configs/quickstart_sweep.yaml`;
-# every field is documented in lle_service/config.py (Sweep, Experiment).
+# every field is documented in lle_service/config/sweep.py (Sweep) and schema.py (Experiment).
 name: quickstart-sweep
 base:
   env: Pendulum-v1

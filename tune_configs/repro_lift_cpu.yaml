@@ -1,4 +1,4 @@
-# The reduced-budget reproduction published in docs/results/ (issue 15): SAC vs SAC-LLE on
+# The reduced-budget reproduction published in docs/results/: SAC vs SAC-LLE on
 # Lift under the robosuite protocol, 5 seeds each (10 Ray Tune trials, two at a time), sized
 # to finish in about 100 minutes on 2 CPU cores.
 #   lle-service sweep tune_configs/repro_lift_cpu.yaml

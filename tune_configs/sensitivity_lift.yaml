@@ -4,7 +4,7 @@
 # settings x 5 seeds = 40 trials. The paper does not list the values it tried; these span two
 # orders of magnitude (one for the window) around each.
 #
-# Only settings that change the computation are swept (issue 13; measured on random-action
+# Only settings that change the computation are swept (measured on random-action
 # replay data of Lift, BlockCatchUnderarm and HalfCheetah by benchmarks/lle_solver.py,
 # docs/sac_lle.md):
 # * The base uses the paper's W solver (lle.w_solver: gradient_descent, well-posed by the

@@ -3,8 +3,11 @@
 Everything a user writes in an experiment or sweep file is validated here, completely and
 before Ray or MLflow start. The modules, bottom up:
 
-* ``methods``: the methods an experiment can name and what each changes;
+* ``methods``: the methods an experiment can name (built in and installed) and what
+  each changes;
 * ``schema``: the experiment models (every field documented in one place);
+* ``search``: a sweep's sampled hyperparameters (distributions, searcher) and its
+  early-stopping scheduler;
 * ``sweep``: the sweep model and its expansion into experiments;
 * ``errors``: ``ConfigError`` and the one-line error format (bounded, secrets scrubbed);
 * ``yaml_io``: reading a config file and its YAML as hostile input (kind, size, encoding,
@@ -22,7 +25,13 @@ from lle_service.config.loading import (
     load_experiment,
     parse_config,
 )
-from lle_service.config.methods import METHODS, Method, known_methods
+from lle_service.config.methods import (
+    BUILTIN_METHODS,
+    METHODS,
+    MethodSpec,
+    get_method,
+    known_methods,
+)
 from lle_service.config.schema import (
     PROTOCOL_PRESETS,
     AuxiliarySettings,
@@ -35,6 +44,7 @@ from lle_service.config.schema import (
     StopCriteria,
     TrackingSettings,
 )
+from lle_service.config.search import Distribution, SweepScheduler, SweepSearch
 from lle_service.config.sweep import (
     DEFAULT_MAX_TRIALS,
     VARIANTS_AXIS,
@@ -47,28 +57,33 @@ from lle_service.config.sweep import (
 )
 
 __all__ = [
+    "BUILTIN_METHODS",
     "DEFAULT_MAX_TRIALS",
     "METHODS",
     "PROTOCOL_PRESETS",
     "VARIANTS_AXIS",
     "AuxiliarySettings",
     "ConfigError",
+    "Distribution",
     "EnvSelection",
     "EvalSettings",
     "Experiment",
     "LLESettings",
-    "Method",
+    "MethodSpec",
     "Protocol",
     "SACSettings",
     "StopCriteria",
     "Sweep",
     "SweepCheckpointing",
     "SweepGrid",
+    "SweepScheduler",
+    "SweepSearch",
     "TrackingSettings",
     "TrialResources",
     "apply_grid_point",
     "apply_overrides",
     "format_validation_error",
+    "get_method",
     "known_methods",
     "load_config",
     "load_experiment",

@@ -1,10 +1,11 @@
 """Config errors: one line per problem, ``file:line: field.path: message (got value)``.
 
-Every line is built here, bounded and scrubbed (issue 12): a value is echoed through
-:func:`short_repr` (at most :data:`MAX_GOT_CHARS` characters, computed without ever building
-the full repr, so an alias-expanded or huge value costs nothing), a line is cut at
-:data:`MAX_LINE_CHARS`, and :func:`scrub_secrets` removes URI passwords and token-like query
-values from every line, whichever field they were written in.
+Every line is built here, bounded and scrubbed (a config file is untrusted input, and its
+error lines are printed and logged): a value is echoed through :func:`short_repr` (at most
+:data:`MAX_GOT_CHARS` characters, computed without ever building the full repr, so an
+alias-expanded or huge value costs nothing), a line is cut at :data:`MAX_LINE_CHARS`, and
+:func:`scrub_secrets` removes URI passwords and token-like query values from every line,
+whichever field they were written in.
 """
 
 from __future__ import annotations

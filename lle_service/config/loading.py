@@ -1,10 +1,11 @@
 """Loading experiment and sweep files: YAML -> validated models, with every error reported
 as ``file:line: field.path: message`` before Ray or MLflow start; ``--set`` overrides.
 
-Order of the checks (issue 12): the file (``yaml_io``: kind, size, encoding), its YAML
-(depth, alias expansion, keys written twice), the schema (every field), a sweep's grid (its
-size against ``max_trials`` before expansion, then every grid point, once), and last what
-depends on the machine (``resources``: memory).
+Order of the checks (the input is untrusted, so nothing expensive runs on it unchecked):
+the file (``yaml_io``: kind, size, encoding), its YAML (depth, alias expansion, keys written
+twice), the schema (every field), a sweep's grid (its size against ``max_trials`` before
+expansion, then every grid point, once), and last what depends on the machine
+(``resources``: memory).
 """
 
 from __future__ import annotations

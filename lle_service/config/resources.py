@@ -1,6 +1,6 @@
 """Whether this machine can serve a config: its replay buffers and env-runner processes
-against the memory available, checked when a config is loaded, before anything starts
-(issue 12). The schema bounds every size; this adds what depends on the machine.
+against the memory available, checked when a config is loaded, before anything starts.
+The schema bounds every size; this adds what depends on the machine.
 
 The replay buffer's size is computed from the env's declared dims (the registry declares
 them for every built-in env, so nothing is built); an env whose dims are not declared for
@@ -117,7 +117,10 @@ def check_memory(
         return [f"{where(source, line_of(lines, tuple(need.field.split('.'))))}: {need.field}: "
                 f"the run needs {_gib(need.total)}: {need.explanation}, {here} (got {need.got})"]
     largest: tuple[TrialMemory, dict[str, Any]] | None = None
-    for point, experiment in config.grid_points():
+    # A sampled buffer or env-runner count is as large as its upper bound at most.
+    candidates = [(point, e) for point, e in config.grid_points()] + [
+        ({"search": label}, e) for label, e in config.bound_points()]
+    for point, experiment in candidates:
         need = trial_memory(experiment, own_process=True)
         if need is not None and (largest is None or need.total > largest[0].total):
             largest = (need, point)
@@ -130,7 +133,7 @@ def check_memory(
         return [f"{where(source, line_of(lines, field))}: {'.'.join(field)}: a trial needs "
                 f"{_gib(need.total)}: {need.explanation}, {here} (got {need.got}) "
                 f"[grid point: {label}]"]
-    concurrent = min(config.max_concurrent_trials or 1, len(config.grid_points()))
+    concurrent = min(config.max_concurrent_trials or 1, config.num_trials)
     if concurrent > 1 and concurrent * need.total > available:
         return [f"{where(source, line_of(lines, ('max_concurrent_trials',)))}: "
                 f"max_concurrent_trials: {concurrent} trials at once need up to "

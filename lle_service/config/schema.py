@@ -1,8 +1,9 @@
 """The experiment schema: the single source of truth for every setting of one training run.
 
-An experiment file (YAML) has the top-level keys ``env``, ``method``, ``protocol``, ``seed``,
-``sac``, ``lle``, ``stop``, ``eval`` and ``tracking``; each is one model below, and every field
-carries its documentation in its ``description``. Every model forbids unknown keys.
+An experiment file (YAML) has the top-level keys ``env``, ``method``, ``method_options``,
+``protocol``, ``seed``, ``sac``, ``lle``, ``stop``, ``eval`` and ``tracking``; each is one model
+below (``method_options``: the method's own model, ``lle_service.config.methods``), and every
+field carries its documentation in its ``description``. Every model forbids unknown keys.
 
 Protocol presets are the paper's two training protocols (its hyperparameter table,
 docs/design.md "Protocols"); any field of a preset can be overridden::
@@ -23,20 +24,22 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
 
 from lle_service.config.errors import SECRET_ERROR, field_error, scrub_secrets, short_repr
-from lle_service.config.methods import METHODS, known_methods
-from lle_service.envs import get_env_spec, known_env_names
+from lle_service.config.methods import BUILTIN_METHODS, get_method, strict_options_model
+from lle_service.envs import EnvCheckError, UnknownEnvironmentError, get_env_spec
+from lle_service.plugins import PluginError
 
 
 class StrictModel(BaseModel):
     """Base of every config model: unknown keys are errors, values are re-validated on
-    assignment, every float must be finite (``inf`` / ``nan`` are errors everywhere, issue
-    12), and field docs come from the ``description``s."""
+    assignment, every float must be finite (``inf`` / ``nan`` are errors everywhere: a
+    nan would slip past every bound), and field docs come from the ``description``s."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
@@ -46,7 +49,7 @@ NonNegativeInt = Annotated[int, Field(ge=0)]
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegativeFloat = Annotated[float, Field(ge=0)]
 
-# Upper bounds (issue 12: a value no machine can serve is an error before anything starts;
+# Upper bounds (a value no machine can serve is an error before anything starts;
 # each is stated in its field's description). Far above the paper's values (widths 256,
 # 500k env steps, 10 evaluation episodes), below what would exhaust a node or never end.
 MAX_WIDTH = 8_192  # network widths and feature sizes
@@ -80,11 +83,18 @@ def _non_finite_path(value: Any, path: str = "") -> tuple[str, float] | None:
 
 class EnvSelection(StrictModel):
     """Which environment to train on, and its options (validated by the env's own
-    options model, see ``lle-service envs``)."""
+    options model, see ``lle-service envs``). A Gymnasium id (``gymnasium:<id>``) is built
+    once here, in a child process, to check its options and learn its dims (cached per id
+    and options: a sweep builds each once)."""
 
-    name: str = Field(description="Registered environment name (see `lle-service envs`).")
+    name: str = Field(
+        description="Environment name: a built-in or installed one (see `lle-service envs`), "
+        "or any Gymnasium id as gymnasium:<id> (gymnasium:<module>:<id> imports <module> "
+        "first)."
+    )
     options: dict[str, Any] = Field(
-        default_factory=dict, description="Environment-specific options."
+        default_factory=dict, description="Environment-specific options (for a Gymnasium id: "
+        "gymnasium.make keyword arguments)."
     )
 
     @model_validator(mode="before")
@@ -96,10 +106,14 @@ class EnvSelection(StrictModel):
     @field_validator("name")
     @classmethod
     def _known_name(cls, name: str) -> str:
-        if name not in known_env_names():
-            raise ValueError(
-                f"unknown environment {short_repr(name)}; known: {', '.join(known_env_names())}"
-            )
+        try:
+            get_env_spec(name)  # an installed plugin's entry points are read only here
+        except UnknownEnvironmentError as err:
+            raise ValueError(err.describe(short_repr(name))) from None
+        except EnvCheckError as err:
+            raise ValueError(err.message) from None
+        except PluginError as err:
+            raise ValueError(str(err)) from None
         return name
 
     @model_validator(mode="after")
@@ -113,11 +127,18 @@ class EnvSelection(StrictModel):
         try:
             resolved = spec.options_model.model_validate(self.options)
         except ValidationError as err:
-            problems = "; ".join(
-                f"options.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
-                for e in err.errors()
-            )
-            raise ValueError(f"invalid options for {self.name}: {problems}") from None
+            # One line, named by the first bad option (the others follow in its message).
+            problems = [(".".join(["options", *(str(p) for p in e["loc"])]),
+                         e["msg"].removeprefix("Value error, "), e.get("input"))
+                        for e in err.errors()]
+            (field, message, got), rest = problems[0], problems[1:]
+            message += "".join(f"; {f}: {m}" for f, m, _ in rest)
+            raise field_error(field, message, None if isinstance(got, dict) else got,
+                              related=("options",)) from None
+        try:
+            spec.declared_shape(resolved)  # a Gymnasium id is built once here (cached)
+        except EnvCheckError as err:
+            raise field_error(err.field, err.message, related=("options", "name")) from None
         # Store the options with their defaults filled in, so a run's params show them.
         object.__setattr__(self, "options", resolved.model_dump(mode="json"))
         return self
@@ -235,20 +256,25 @@ class Protocol(StrictModel):
 
 
 class AuxiliarySettings(StrictModel):
-    """The auxiliary-loss baselines' settings (methods sac_recon, sac_next, ...)."""
+    """The auxiliary-loss slot of the backbone, for every method with an auxiliary loss
+    (sac_recon, sac_spr, ..., and installed ones); a method's own options are its
+    ``method_options``."""
 
     weight: NonNegativeFloat = Field(
         1.0, description="Weight of the auxiliary loss in the critic loss."
     )
     hidden: PositiveInt = Field(
-        256, le=MAX_WIDTH, description="Width of the auxiliary networks' MLPs (at most 8,192)."
+        256, le=MAX_WIDTH, description="Width of the auxiliary networks' MLPs (the built-in "
+        "baselines'; a loss reads it as self.hidden; at most 8,192)."
     )
-    spr_target_tau: float = Field(
-        0.01, gt=0, le=1,
-        description="sac_spr: EMA coefficient of the target encoder and projection, "
-        "target <- tau * online + (1 - tau) * target after every critic step (1 = an "
-        "undelayed copy). 0.01 is SPR's momentum 0.99 for training without augmentation.",
-    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "spr_target_tau" in data:
+            raise field_error("spr_target_tau", "moved to method_options.target_tau (method "
+                              "sac_spr)", data["spr_target_tau"])
+        return data
 
 
 class SACSettings(StrictModel):
@@ -465,7 +491,7 @@ class TrackingSettings(StrictModel):
     @field_validator("uri")
     @classmethod
     def _no_credentials(cls, uri: str | None) -> str | None:
-        # Issue 12: a config file is shared (git, sweep state, MLflow artifacts), a secret
+        # A config file is shared (git, sweep state, MLflow artifacts), a secret
         # in it leaks; MLflow reads credentials from its environment variables.
         if uri is None:
             return uri
@@ -490,7 +516,15 @@ class Experiment(StrictModel):
     """One training run."""
 
     env: EnvSelection = Field(description="Environment and its options.")
-    method: str = Field(description=f"Method name: one of {', '.join(known_methods())}.")
+    method: str = Field(
+        description=f"Method name: one of {', '.join(sorted(BUILTIN_METHODS))}, or one an "
+        "installed package adds (`lle-service methods` lists them)."
+    )
+    method_options: dict[str, Any] = Field(
+        default_factory=dict, validate_default=True,
+        description="The method's own options, validated by its options model (see "
+        "`lle-service methods`); stored with its defaults filled in.",
+    )
     protocol: Protocol = Field(
         default_factory=lambda: Protocol.model_validate("default"),
         description="Training protocol preset and overrides.",
@@ -507,15 +541,25 @@ class Experiment(StrictModel):
     @field_validator("method")
     @classmethod
     def _known_method(cls, method: str) -> str:
-        if method not in METHODS:
-            raise ValueError(
-                f"unknown method {method!r}; allowed: {', '.join(known_methods())}"
-            )
+        try:
+            get_method(method)  # loads an installed method's plugin on first use
+        except ValueError as err:  # UnknownMethodError, PluginError: one line each
+            raise ValueError(str(err)) from None
         return method
+
+    @field_validator("method_options")
+    @classmethod
+    def _valid_method_options(cls, options: dict[str, Any],
+                              info: ValidationInfo) -> dict[str, Any]:
+        if "method" not in info.data:
+            return options  # the method itself is invalid: reported there
+        model = strict_options_model(get_method(info.data["method"]).options)
+        # A ValidationError raised here is reported per field, as method_options.<field>.
+        return model.model_validate(options).model_dump(mode="json")
 
     @model_validator(mode="after")
     def _consistent(self) -> "Experiment":
-        method = METHODS[self.method]
+        method = get_method(self.method)
         if self.protocol.batch_size > self.sac.buffer_size:
             raise field_error(
                 "protocol.batch_size",
@@ -537,7 +581,8 @@ class Experiment(StrictModel):
                 "window cannot be longer than an episode", self.lle.window,
                 related=("protocol.horizon", "env"))
         fused_width = 2 * self.sac.feature_dim
-        if method.fusion == "self_attention" and fused_width % self.lle.token_size:
+        attention = "self_attention" in (method.fusion, method.second_encoder_fusion)
+        if attention and fused_width % self.lle.token_size:
             raise ValueError(
                 f"lle.token_size ({self.lle.token_size}) must divide the fused width "
                 f"2 * sac.feature_dim = {fused_width}"

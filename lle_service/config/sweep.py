@@ -4,7 +4,7 @@
 A sweep is expanded once, when it is loaded: the product of the axis lengths is checked
 against ``max_trials`` first, then every grid point is validated, and the validated
 experiments are kept on the (frozen) ``Sweep``: ``validate``, ``sweep`` and ``submit`` and
-the trial specs all read them (issue 12).
+the trial specs all read them, so no grid point is validated twice in one process.
 """
 
 from __future__ import annotations
@@ -24,8 +24,10 @@ from pydantic import (
     ValidationError,
     field_validator,
 )
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from lle_service.config.errors import (
+    CROSS_FIELD_ERROR,
     ConfigError,
     field_error,
     field_part,
@@ -34,6 +36,7 @@ from lle_service.config.errors import (
     short_repr,
     where,
 )
+from lle_service.config.methods import get_method, strict_options_model
 from lle_service.config.schema import (
     MAX_PROCESSES,
     Experiment,
@@ -44,6 +47,7 @@ from lle_service.config.schema import (
     Seed,
     StrictModel,
 )
+from lle_service.config.search import SweepScheduler, SweepSearch
 
 #: Default of ``Sweep.max_trials`` (the paper's largest grid has 720 trials).
 DEFAULT_MAX_TRIALS = 5_000
@@ -250,6 +254,12 @@ class Sweep(StrictModel):
     )
     base: dict[str, Any] = Field(description="The base experiment (same keys as one).")
     grid: SweepGrid = Field(default_factory=SweepGrid)
+    method_options: dict[str, dict[str, Any]] = Field(
+        default_factory=dict,
+        description="Method name -> the method_options of that method's grid points (on "
+        "top of base.method_options, which every grid point gets): a grid over methods whose "
+        "options differ, e.g. {sac_spr: {target_tau: 0.05}}.",
+    )
     resources_per_trial: TrialResources = Field(default_factory=TrialResources)
     max_concurrent_trials: PositiveInt | None = Field(
         None, le=MAX_TRIALS_LIMIT,
@@ -268,13 +278,64 @@ class Sweep(StrictModel):
         description="Retries of a failed trial, each from its last checkpoint; a trial "
         "failing once more is marked FAILED (in Tune and in MLflow). At most 100."
     )
+    search: SweepSearch | None = Field(
+        None, description="Sampled hyperparameters crossed with the grid (config.search): "
+        "num_samples configurations from distributions over dotted paths, drawn by Tune "
+        "(seeded) or searched by Optuna's TPE. Null: the grid alone.",
+    )
+    scheduler: SweepScheduler | None = Field(
+        None, description="Early stopping on the evaluation return against env steps "
+        "(config.search): asha or median. Null: every trial runs its stop.env_steps.",
+    )
 
     _points: list[tuple[dict[str, Any], Experiment]] | None = PrivateAttr(None)
+    _bounds: list[tuple[str, Experiment]] | None = PrivateAttr(None)
 
     @field_validator("base", mode="before")
     @classmethod
     def _plain_base(cls, base: Any) -> Any:
         return _plain(base, "a base value")
+
+    @field_validator("method_options", mode="before")
+    @classmethod
+    def _plain_method_options(cls, options: Any) -> Any:
+        return _plain(options, "a method option")
+
+    @field_validator("search", mode="before")
+    @classmethod
+    def _plain_search(cls, search: Any) -> Any:
+        return _plain(search, "a search value")
+
+    @field_validator("search")
+    @classmethod
+    def _search_paths(cls, search: SweepSearch | None) -> SweepSearch | None:
+        for path in (search.space if search else ()):
+            _check_path(path, "search path")
+        return search
+
+    @field_validator("method_options")
+    @classmethod
+    def _valid_method_options(cls, options: dict[str, dict[str, Any]]
+                              ) -> dict[str, dict[str, Any]]:
+        problems: list[InitErrorDetails] = []
+        for name, values in options.items():
+            try:
+                model = strict_options_model(get_method(name).options)
+            except ValueError as err:  # UnknownMethodError, PluginError: one line each
+                problems.append(InitErrorDetails(
+                    type=PydanticCustomError("unknown_method", "{message}",
+                                             {"message": str(err)}),
+                    loc=(name,), input=name))
+                continue
+            try:
+                model.model_validate(values)
+            except ValidationError as err:
+                problems += [InitErrorDetails(
+                    type=PydanticCustomError(e["type"], "{message}", {"message": e["msg"]}),
+                    loc=(name, *e["loc"]), input=e["input"]) for e in err.errors()]
+        if problems:  # reported per field, as method_options.<method>.<field>
+            raise ValidationError.from_exception_data("method_options", problems)
+        return options
 
     def grid_points(
         self, *, source: str = "<sweep>", lines: dict[tuple, int] | None = None
@@ -283,10 +344,29 @@ class Sweep(StrictModel):
         order; computed on the first call and kept (raises ConfigError listing all)."""
         if self._points is None:
             points, errors = expand_sweep(self, source=source, lines=lines)
+            bounds: list[tuple[str, Experiment]] = []
+            if not errors:
+                bounds, errors = check_search(self, points, source=source, lines=lines)
             if errors:
                 raise ConfigError(errors)
-            self._points = points
+            self._points, self._bounds = points, bounds
         return list(self._points)
+
+    def bound_points(self) -> list[tuple[str, Experiment]]:
+        """The experiments validation built at each sampled path's bounds or choices
+        (label, experiment); empty without a search."""
+        self.grid_points()
+        return list(self._bounds or [])
+
+    @property
+    def num_samples(self) -> int:
+        """Configurations per grid point (1 without a search)."""
+        return self.search.num_samples if self.search else 1
+
+    @property
+    def num_trials(self) -> int:
+        """Grid points x sampled configurations."""
+        return len(self.grid_points()) * self.num_samples
 
     def expand(self) -> list[Experiment]:
         """Every experiment of the grid, validated (raises ConfigError listing all)."""
@@ -392,9 +472,11 @@ class GridPathError(PathError):
         self.field = field
 
 
-def apply_grid_point(base: dict[str, Any], point: dict[str, Any]) -> dict[str, Any]:
-    """The experiment data of one grid point ``{axis: value}`` on ``base`` (a copy);
-    GridPathError naming the grid entry whose path does not fit."""
+def apply_grid_point(base: dict[str, Any], point: dict[str, Any],
+                     method_options: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The experiment data of one grid point ``{axis: value}`` on ``base`` (a copy), with the
+    sweep's ``method_options`` of its method merged into its own; GridPathError naming the
+    grid entry whose path does not fit."""
     data = copy.deepcopy(base)
     for path, value in point.items():
         items = value.items() if path == VARIANTS_AXIS else [(path, value)]
@@ -409,6 +491,9 @@ def apply_grid_point(base: dict[str, Any], point: dict[str, Any]) -> dict[str, A
                 set_path(data, sub_path, sub_value)
             except PathError as err:
                 raise GridPathError(field, str(err)) from None
+    own = (method_options or {}).get(data.get("method"))
+    if own is not None:
+        data["method_options"] = {**(data.get("method_options") or {}), **own}
     return data
 
 
@@ -420,12 +505,16 @@ def expand_sweep(
     expanded; two grid points giving the same experiment are an error."""
     axes = sweep_axes(sweep)
     sizes = [len(values) for _, values in axes]
-    total = math.prod(sizes)
+    total = math.prod(sizes) * sweep.num_samples
     if total > sweep.max_trials:
-        product = " x ".join(f"{path} {n}" for (path, _), n in zip(axes, sizes))
-        return [], [f"{where(source, line_of(lines, ('grid',)))}: grid: {total:,} trials "
-                    f"({product}) exceed max_trials ({sweep.max_trials:,}); shrink the grid "
-                    "or raise max_trials"]
+        factors = [(path, n) for (path, _), n in zip(axes, sizes)]
+        if sweep.search:
+            factors.append(("search.num_samples", sweep.num_samples))
+        product = " x ".join(f"{path} {n}" for path, n in factors)
+        field = ("search", "num_samples") if sweep.search else ("grid",)
+        return [], [f"{where(source, line_of(lines, field))}: {field[0]}: {total:,} trials "
+                    f"({product}) exceed max_trials ({sweep.max_trials:,}); shrink the "
+                    f"{'grid or num_samples' if sweep.search else 'grid'} or raise max_trials"]
     points: list[tuple[dict[str, Any], Experiment]] = []
     errors: list[str] = []
     seen: set[str] = set()
@@ -435,7 +524,7 @@ def expand_sweep(
         point = {path: v for (path, _), v in zip(axes, combo)}
         label = ", ".join(f"{path}={short_repr(value, 60)}" for path, value in point.items())
         try:
-            data = apply_grid_point(sweep.base, point)
+            data = apply_grid_point(sweep.base, point, sweep.method_options)
         except GridPathError as err:
             line = (f"{where(source, line_of(lines, err.field))}: "
                     f"{'.'.join(field_part(p) for p in err.field)}: {err}")
@@ -466,3 +555,149 @@ def expand_sweep(
                       + (f" ({more} more such pairs)" if more else "")
                       + "; every trial must differ")
     return points, errors
+
+
+def _integer_field(dotted: str, model: type[BaseModel] = Experiment) -> bool:
+    """Whether the schema's field at ``dotted`` takes integers only (a float distribution
+    there would draw invalid values between its valid bounds); False where unknown."""
+    *parents, leaf = dotted.split(".")
+    for part in parents:
+        field = model.model_fields.get(part)
+        annotation = field.annotation if field else None
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            return False
+        model = annotation
+    field = model.model_fields.get(leaf)
+    if field is None:
+        return False
+    args = typing.get_args(field.annotation) or (field.annotation,)
+    kinds = {typing.get_args(a)[0] if typing.get_origin(a) is typing.Annotated else a
+             for a in args} - {type(None)}
+    return bool(kinds) and kinds <= {int}
+
+
+def _grid_data_without_seeds(sweep: Sweep, points: list[tuple[dict[str, Any], Experiment]]
+                             ) -> list[tuple[str, dict[str, Any]]]:
+    """(label, experiment data) of each distinct grid point apart from its seed: a bound
+    that one seed accepts every seed accepts."""
+    out, seen = [], set()
+    for point, _ in points:
+        point = {k: v for k, v in point.items() if k != "seed"}
+        key = _canonical(point)
+        if key not in seen:
+            seen.add(key)
+            label = ", ".join(f"{k}={short_repr(v, 60)}" for k, v in point.items())
+            out.append((label, apply_grid_point(sweep.base, point, sweep.method_options)))
+    return out
+
+
+def check_search(
+    sweep: Sweep, points: list[tuple[dict[str, Any], Experiment]], *, source: str = "<sweep>",
+    lines: dict[tuple, int] | None = None,
+) -> tuple[list[tuple[str, Experiment]], list[str]]:
+    """The search's and the scheduler's checks against the expanded grid: each sampled
+    path is its own (not a grid axis's or a variant's), leads through mappings, is drawn
+    with integers if its field takes integers, and every grid point's experiment is valid at
+    each of its bounds (or choices); a scheduler has evaluations to compare and steps to
+    reach. Returns the experiments built at the bounds and the error lines (one per path)."""
+    errors: list[str] = []
+    bounds: list[tuple[str, Experiment]] = []
+    search = sweep.search
+    grid_paths = set(sweep.grid.params)
+    variant_paths = {p for variant in sweep.grid.variants or [] for p in variant}
+    for path, dist in (search.space.items() if search else ()):
+        field = ("search", "space", path)
+        at = f"{where(source, line_of(lines, field))}: {'.'.join(map(field_part, field))}"
+        if path in grid_paths or path in variant_paths:
+            where_else = "grid.params" if path in grid_paths else "grid.variants"
+            errors.append(f"{at}: {path} is also set by {where_else}: a path is either "
+                          "sampled or on the grid")
+            continue
+        problem = schema_path_problem(path)
+        if problem is not None:
+            errors.append(f"{at}: {problem}")
+            continue
+        if dist.is_float and _integer_field(path):
+            errors.append(f"{at}: {path} takes integers; {dist.kind} draws fractions: use "
+                          "randint, qrandint or choice (got "
+                          f"{short_repr(dist.spec()[dist.kind])})")
+            continue
+        problem = None
+        grid = _grid_data_without_seeds(sweep, points)
+        for value in dist.extremes():
+            failures = []
+            for label, data in grid:
+                trial = copy.deepcopy(data)
+                try:
+                    set_path(trial, path, value)
+                    experiment = Experiment.model_validate(trial)
+                except PathError as err:
+                    failures.append((label, str(err)))
+                except ValidationError as err:
+                    first = err.errors()[0]
+                    loc = [str(p) for p in first["loc"]]
+                    if first["type"] == CROSS_FIELD_ERROR:
+                        loc += (first.get("ctx") or {}).get("field", "").split(".")
+                    named = ".".join(p for p in loc if p) or "the experiment"
+                    failures.append((label, f"is outside {named}'s range: "
+                                            f"{first['msg'].removeprefix('Value error, ')}"))
+                else:
+                    bounds.append((f"{path}={short_repr(value, 60)}"
+                                   + (f", {label}" if label else ""), experiment))
+            if failures:
+                label, why = failures[0]
+                what = "choice" if dist.kind == "choice" else f"{dist.kind} bound"
+                # Name the grid point only where the value fails at some of them only.
+                at_point = f" at grid point [{label}]" if len(failures) < len(grid) else ""
+                if why.startswith("is outside "):
+                    named, _, msg = why.partition(": ")
+                    problem = f"{what} {short_repr(value)} {named}{at_point}: {msg}"
+                else:
+                    problem = f"{what} {short_repr(value)}{at_point}: {why}"
+                break
+        if problem is not None:
+            errors.append(f"{at}: {problem}")
+    if sweep.scheduler is not None and not errors:
+        errors += _check_scheduler(sweep, [e for _, e in points] + [e for _, e in bounds],
+                                   source, lines)
+    if search is not None and search.algorithm == "optuna" and not errors:
+        metric = search.metric
+        never = [e for _, e in points
+                 if metric.startswith("eval/") and not e.eval.at_end
+                 and not e.eval.interval_env_steps]
+        if never:
+            field = ("search", "metric")
+            errors.append(f"{where(source, line_of(lines, field))}: search.metric: the trials "
+                          f"never log {metric} (eval.interval_env_steps 0 and eval.at_end "
+                          "false): Optuna would have nothing to optimise")
+    return bounds, errors
+
+
+def _check_scheduler(sweep: Sweep, experiments: list[Experiment], source: str,
+                     lines: dict[tuple, int] | None) -> list[str]:
+    scheduler = sweep.scheduler
+
+    def line(name: str, message: str) -> str:
+        field = ("scheduler", name) if name else ("scheduler",)
+        return (f"{where(source, line_of(lines, field))}: {'.'.join(field)}: {message}")
+
+    longest = max(e.stop.env_steps for e in experiments)
+    shortest = min(e.stop.env_steps for e in experiments)
+    if scheduler.grace_env_steps >= shortest:
+        return [line("grace_env_steps", f"{scheduler.grace_env_steps:,} is not below the "
+                     f"trials' stop.env_steps ({shortest:,}): no trial could be stopped")]
+    if scheduler.max_env_steps is not None and scheduler.max_env_steps < longest:
+        return [line("max_env_steps", f"{scheduler.max_env_steps:,} is below the trials' "
+                     f"stop.env_steps ({longest:,}): ASHA would stop every trial there; "
+                     "lower stop.env_steps instead")]
+    if scheduler.metric.startswith("eval/"):
+        intervals = {e.eval.interval_env_steps for e in experiments}
+        if 0 in intervals:
+            return [line("metric", f"{scheduler.metric} is logged only at the end "
+                         "(eval.interval_env_steps 0): set the base's eval.interval_env_steps "
+                         "so trials are evaluated while they train")]
+        if scheduler.grace_env_steps < max(intervals):
+            return [line("grace_env_steps", f"{scheduler.grace_env_steps:,} is below "
+                         f"eval.interval_env_steps ({max(intervals):,}): a trial has no "
+                         "evaluation to compare by then")]
+    return []

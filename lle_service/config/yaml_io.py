@@ -1,4 +1,4 @@
-"""Reading config files and ``--set`` values as hostile input (issue 12).
+"""Reading config files and ``--set`` values as hostile input.
 
 A config file is checked before any parse work: it must be a regular file (``os.stat``
 first, so a named pipe or a device is never opened and cannot block; the file is then opened

@@ -11,55 +11,51 @@ Families:
 
 * ``gymnasium``: ``Pendulum-v1``, ``InvertedPendulum-v5``, ``HalfCheetah-v5`` (smoke envs: no
   options, registered TimeLimit unless a horizon is given);
-* ``robosuite`` (1.5.2, Panda, BASIC controller, default horizon 1000): Lift, Stack,
-  NutAssembly (+Single/Square/Round), PickPlace (+Single/Can/Bread/Milk/Cereal); obs =
-  ``object-state`` + ``robot0_proprio-state`` by default (Lift 60, Stack 73, PickPlaceCan 64),
-  action 7;
+* ``robosuite`` (1.5.2, BASIC controller, default horizon 1000): every task it ships, Lift,
+  Stack, NutAssembly (+Single/Square/Round), PickPlace (+Single/Can/Bread/Milk/Cereal), Door,
+  Wipe, ToolHang with one robot (Panda; any robot robosuite has), TwoArmLift, TwoArmPegInHole,
+  TwoArmHandover, TwoArmTransport with two (two Pandas, opposed; or one bimanual robot); obs =
+  ``object-state`` + each robot's ``proprio-state`` by default (Lift 60, Stack 73, PickPlaceCan
+  64, TwoArmLift 119), action 7 per Panda (Wipe 6, TwoArmPegInHole 12: no grippers);
 * ``dexgym`` (default horizon 75): the Dexterous Gym two-hand catch tasks (Block/Egg/Pen x
   CatchUnderarm/CatchUnderarmHard/CatchOverarm, dense and Sparse) and hand-over tasks, re-created
   on gymnasium-robotics' Shadow Hand (``lle_service.envs.catch``); flat obs = observation +
   desired goal (140, hand-over 116), action 52 (40). The goal-conditioned dict envs are also
-  gymnasium ids ``lle/<name>``, registered on import.
+  gymnasium ids ``lle/<name>``, registered on import;
+* any Gymnasium id as ``gymnasium:<id>`` (``gymnasium_ids``: gymnasium's MuJoCo robots,
+  gymnasium-robotics' Fetch / Shadow Hand / Adroit tasks, ``gymnasium:<module>:<id>`` for a
+  package that registers its ids on import), flattened and adapted the same way;
+* installed plugins: the ``lle_service.envs`` entry points of other distributions
+  (``registry``), loaded only when a name is not built in, or when everything is listed.
 
-Importing this package imports no simulator (robosuite, mujoco, gymnasium_robotics) and prints
-nothing; ``describe_env`` answers from declared dims for the default options, so listing every
-env builds none.
+Importing this package imports no simulator (robosuite, mujoco, gymnasium_robotics), reads no
+entry point and prints nothing; ``describe_env`` answers from declared dims for the default
+options, so listing every env builds none.
 """
 
+from .gymnasium_ids import EnvCheckError
 from .registry import (
+    BUILTIN_ENV_NAMES,
     ENV_REGISTRY,
     describe_env,
     get_env_spec,
     known_env_names,
     make_env,
+    plugin_problems,
     register_env_spec,
 )
 from .spec import EnvSpec, UnknownEnvironmentError
 
 __all__ = [
+    "BUILTIN_ENV_NAMES",
     "ENV_REGISTRY",
+    "EnvCheckError",
     "EnvSpec",
     "UnknownEnvironmentError",
     "describe_env",
     "get_env_spec",
     "known_env_names",
     "make_env",
+    "plugin_problems",
     "register_env_spec",
 ]
-
-#: Comma-separated modules imported here, in every process that imports the registry (the
-#: CLI, Tune trials, env runners), so they can add envs with `register_env_spec`: e.g. a
-#: site's own tasks, or the tests' fault-injection env. Processes inherit it from the
-#: environment (Ray workers from the process that started Ray, Ray jobs via runtime_env).
-ENV_PLUGINS_VAR = "LLE_SERVICE_ENV_PLUGINS"
-
-
-def _load_env_plugins() -> None:
-    import importlib
-    import os
-
-    for name in filter(None, (n.strip() for n in os.environ.get(ENV_PLUGINS_VAR, "").split(","))):
-        importlib.import_module(name)
-
-
-_load_env_plugins()

@@ -35,7 +35,7 @@ _GOAL_DIM = 7
 
 
 class DexGymOptions(BaseModel):
-    """Options of a Dexterous Gym task (the original's constructor options, §1 of the spec).
+    """Options of a Dexterous Gym task (the original's constructor options, §C1).
 
     The reward type is part of the task name (``...Sparse-v0``) and the goal boxes are part of
     the scene, so neither is an option here.

@@ -10,6 +10,8 @@ from typing import Any
 import gymnasium as gym
 from pydantic import BaseModel
 
+from lle_service.plugins import BUILTIN_PACKAGE
+
 #: A factory builds the env from validated options, the effective horizon (None: the env's own
 #: default) and the constructor seed.
 EnvFactory = Callable[[BaseModel, "int | None", "int | None"], gym.Env]
@@ -22,12 +24,25 @@ class UnknownEnvironmentError(KeyError, ValueError):
     config value), so callers may catch either.
     """
 
-    def __init__(self, name: str, known: list[str]):
+    def __init__(self, name: str, known: list[str], *, message: str | None = None,
+                 problems: list[str] | None = None):
         self.name = name
         self.known = list(known)
-        super().__init__(
-            f"unknown environment {name!r}; known environments: {', '.join(self.known)}"
-        )
+        #: What went wrong instead of "unknown environment" (a Gymnasium id not registered).
+        self.message = message
+        #: Installed plugins that failed to load (one may have been meant to add ``name``).
+        self.problems = list(problems or [])
+        super().__init__(self.describe(repr(name)))
+
+    def describe(self, shown_name: str) -> str:
+        """The message, with ``shown_name`` standing for the name (a caller may abbreviate)."""
+        text = self.message or f"unknown environment {shown_name}"
+        # Plugin problems before the long list of names: a cut line keeps them.
+        text += "".join(f"; {problem}" for problem in self.problems)
+        if self.known:
+            text += (f"; known environments: {', '.join(self.known)}, or any Gymnasium id as "
+                     "gymnasium:<id>")
+        return text
 
     def __str__(self) -> str:  # KeyError's __str__ would repr() the message
         return str(self.args[0])
@@ -50,8 +65,13 @@ class EnvSpec:
         factory: builds the env; use :meth:`make` instead of calling it.
         obs_dim, action_dim: the flat observation and action sizes with the default options,
             when declared (every built-in env): listing every env and validating a config
-            (the replay buffer's size, issue 12) then need no construction.
+            (the replay buffer's size) then need no construction.
             ``tests/test_envs.py`` checks each against a constructed env.
+        shape_of: ``options -> (obs_dim, action_dim)`` or None, for options other than the
+            defaults (robosuite: composed from its measured table; a Gymnasium id: one build
+            in a child process, which may raise ``gymnasium_ids.EnvCheckError``).
+        package: the distribution the env comes from (``lle-service`` for the built-ins,
+            a plugin's distribution, the module providing a Gymnasium id).
     """
 
     name: str
@@ -62,6 +82,9 @@ class EnvSpec:
     factory: EnvFactory = field(repr=False, compare=False, kw_only=True)
     obs_dim: int | None = field(default=None, kw_only=True)
     action_dim: int | None = field(default=None, kw_only=True)
+    shape_of: Callable[[BaseModel], "tuple[int, int] | None"] | None = field(
+        default=None, repr=False, compare=False, kw_only=True)
+    package: str = field(default=BUILTIN_PACKAGE, kw_only=True)
 
     def validate_options(self, options: Mapping[str, Any] | BaseModel | None = None) -> BaseModel:
         """Return ``options`` as an instance of :attr:`options_model`.
@@ -110,11 +133,13 @@ class EnvSpec:
     def declared_shape(self, options: BaseModel) -> tuple[int, int] | None:
         """(obs_dim, action_dim) for validated ``options`` without building the env.
 
-        Known only for the default options of an env that declares its dims; else None.
+        Known for the default options of an env that declares its dims, and for whatever
+        options its ``shape_of`` answers; else None.
         """
-        if self.obs_dim is None or self.action_dim is None or options != self.options_model():
-            return None
-        return self.obs_dim, self.action_dim
+        if self.obs_dim is not None and self.action_dim is not None and (
+                options == self.options_model()):
+            return self.obs_dim, self.action_dim
+        return self.shape_of(options) if self.shape_of is not None else None
 
 
 def _check_positive_int(what: str, value: Any, *, minimum: int) -> int | None:

@@ -13,7 +13,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from lle_service.cli import print_config_errors
+from lle_service.console import print_config_errors
 from lle_service.orchestration.jobs import DEFAULT_JOB_STORAGE
 from lle_service.orchestration.sweep.storage import DEFAULT_STORAGE
 
@@ -51,6 +51,7 @@ def run_train(args: argparse.Namespace) -> int:
     from lle_service.orchestration.signals import Interrupted
     from lle_service.orchestration.training import train
     from lle_service.tracking import TrackingError
+    from rllib_models.aux_losses import AuxiliaryLossError
 
     try:
         result = train(
@@ -59,8 +60,13 @@ def run_train(args: argparse.Namespace) -> int:
             ray_address=args.address,
             progress=None if args.quiet else (lambda line: print(line, flush=True)),
         )
+    except ConfigError as err:  # found once the experiment's code is imported (a plugin's)
+        return print_config_errors(err.errors)
     except TrackingError as err:
         return print_config_errors([f"error: {err}"])
+    except AuxiliaryLossError as err:  # the run is FAILED in MLflow, with this line
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except Interrupted as stop:
         return _interrupted("train", stop)
     except KeyboardInterrupt:  # before the stop handlers were installed: nothing started
@@ -74,6 +80,7 @@ def run_train(args: argparse.Namespace) -> int:
         "env_steps_per_s": round(result.env_steps_per_s, 1),
         "final_eval_return": result.final_eval_return,
         "checkpoint": result.checkpoint,
+        "mlflow_ui": result.mlflow_ui,
     }
     print(json.dumps(summary, indent=2))
     return 0
@@ -140,7 +147,8 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         print("sweep interrupted by SIGINT before the sweep started", file=sys.stderr)
         return 130
     summary = {"sweep_id": result.sweep_id, "experiment_path": result.experiment_path,
-               "tracking_uri": result.tracking_uri, "trials": result.trials}
+               "tracking_uri": result.tracking_uri, "mlflow_ui": result.mlflow_ui,
+               "trials": result.trials}
     print(json.dumps(summary, indent=2), flush=True)
     if not result.ok:
         unfinished = [t["trial"] for t in result.trials if t["status"] != "TERMINATED"]
@@ -152,7 +160,9 @@ def run_sweep_command(args: argparse.Namespace) -> int:
 
 def register_sweep(p: argparse.ArgumentParser) -> None:
     p.description = ("Run a sweep (grid of experiments) as one Ray Tune experiment: one trial "
-                     "per grid point, failed trials retried from their last checkpoint, each "
+                     "per grid point and sampled configuration (a search block: Tune's seeded "
+                     "random draws or Optuna's TPE; a scheduler stops trials early), failed "
+                     "trials retried from their last checkpoint, each "
                      "trial one MLflow run in the experiment named after the sweep. The file "
                      "is validated completely before anything starts.")
     p.add_argument("sweep", help="sweep YAML file (with base and grid)")
@@ -190,6 +200,7 @@ def run_submit(args: argparse.Namespace) -> int:
         jobs.refuse_credentials("$MLFLOW_TRACKING_URI", env_uri)
         jobs.refuse_credentials("base.tracking.uri", (config.base.get("tracking") or {}).get("uri"))
         jobs.refuse_credentials("--storage", args.storage)
+        packages, wheels = jobs.plugin_packages(args.pip_package)
         client = jobs.job_client(args.address, insecure=args.insecure)
     except ConfigError as err:
         return print_config_errors(err.errors)
@@ -218,7 +229,8 @@ def run_submit(args: argparse.Namespace) -> int:
                                            sweep_id=sweep_id)
         job_id = client.submit_job(
             entrypoint=entrypoint,
-            runtime_env=jobs.runtime_env(staging, pip=args.pip, env_vars=env_vars),
+            runtime_env=jobs.runtime_env(staging, pip=args.pip, env_vars=env_vars,
+                                         packages=packages, wheels=wheels),
             submission_id=args.submission_id,
             metadata={**metadata, "lle_service.file": rel},
         )
@@ -315,6 +327,11 @@ def register_submit(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pip", action="store_true",
                    help="also put requirements.lock into the runtime_env (Ray installs it "
                         "per job, downloading it): for clusters without the pinned image")
+    p.add_argument("--pip-package", action="append", default=[], metavar="REQ_OR_WHEEL",
+                   help="a plugin the sweep's methods or envs come from, installed by Ray on "
+                        "every node before the job runs: a pip requirement the cluster can "
+                        "download (name==1.0, git+https://...) or a local .whl file, uploaded "
+                        "with the job (repeatable; install it here too: validation runs here)")
     p.add_argument("--submission-id", default=None, help="job id to use (default: Ray's)")
     p.add_argument("--no-wait", action="store_true",
                    help="return after submitting instead of following the logs")

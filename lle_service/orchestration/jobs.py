@@ -8,13 +8,16 @@ job's ``working_dir`` and submits ``python -m lle_service.cli sweep <file>`` thr
 submitted code is what runs, on the cluster's Python environment: the pinned stack of
 ``deploy/Dockerfile`` (pyproject.toml + requirements.lock), or with ``--pip`` the pinned
 requirements installed by Ray into a per-job virtualenv (downloads them on every node).
+Plugins the sweep's methods or envs come from (``--pip-package``: a requirement, or a local
+wheel uploaded with the job) are installed by Ray on every node too, so their entry points
+are found there (docs/extending.md).
 
 Authentication (Ray 2.60 token auth; never disabled here): the token is looked up the way
 Ray's own clients do (``RAY_AUTH_TOKEN``, else the file ``RAY_AUTH_TOKEN_PATH``, else
 ``~/.ray/auth_token``) and sent as ``Authorization: Bearer <token>``. It never goes into
 the job's runtime_env (job specs are visible in the dashboard). See deploy/README.md.
 
-What is never sent (issue 12, parts 2 and 6; docs/security.md): a request without a token
+What is never sent (docs/security.md): a request without a token
 (refused here: the cluster must run with token auth); the token over plain ``http://`` to a
 host that is not loopback, unless ``--insecure``; a tracking or storage URI with
 credentials (they belong in the cluster's environment: a job's entrypoint, runtime_env and
@@ -215,7 +218,7 @@ def stage_working_dir(sweep_file: Path, dest: Path, root: Path | None = None) ->
             shutil.copytree(src, dest / name, ignore=_IGNORE)
         elif src.exists():
             shutil.copy2(src, dest / name)
-    # The working_dir has no .git: its runs read their commit from this record (issue 15).
+    # The working_dir has no .git: its runs read their commit from this record (run provenance).
     write_record(dest / "lle_service", recorded_by="lle-service submit", root=root)
     sweep_file = sweep_file.resolve()
     try:
@@ -246,18 +249,51 @@ def sweep_entrypoint(rel_sweep: str, *, tracking_uri: str | None, storage: str |
     return " ".join(shlex.quote(a) for a in args)
 
 
-def runtime_env(working_dir: str, *, pip: bool, env_vars: dict[str, str] | None = None
-                ) -> dict[str, Any]:
+def plugin_packages(specs: list[str]) -> tuple[list[str], list[str]]:
+    """``--pip-package`` values -> (pip requirements, local wheel files). A requirement
+    (``name==1.0``, ``git+https://...``) is installed by Ray from its index on the cluster; a
+    local ``.whl`` is uploaded with the job (``py_modules``: Ray pip-installs it on each
+    node, entry points included). A local folder is refused: the cluster cannot see it."""
+    from lle_service.redaction import has_credentials, redact_uri
+
+    requirements, wheels = [], []
+    for spec in specs:
+        path = Path(spec).expanduser()
+        if spec.endswith(".whl") and path.is_file():
+            wheels.append(str(path.resolve()))
+        elif spec.endswith(".whl") or path.exists():
+            raise ConfigError([
+                f"--pip-package {spec}: " + ("no such wheel file" if spec.endswith(".whl") else
+                "a local folder or file is not on the cluster; build a wheel (pip wheel "
+                f"--no-deps {spec} -w dist) and pass the .whl, or a requirement from an "
+                "index the cluster reaches (name==version, git+https://...)")])
+        elif has_credentials(spec):
+            raise ConfigError([f"--pip-package {redact_uri(spec)}: carries credentials, "
+                               "and a job's runtime_env is visible in the dashboard; "
+                               "configure the index's credentials on the cluster"])
+        else:
+            requirements.append(spec)
+    return requirements, wheels
+
+
+def runtime_env(working_dir: str, *, pip: bool, env_vars: dict[str, str] | None = None,
+                packages: list[str] = (), wheels: list[str] = ()) -> dict[str, Any]:
     """The job's runtime_env: the staged project as working_dir (Ray uploads it to the
     cluster's internal KV store: nothing is downloaded), and with ``pip`` the pinned
-    requirements, which Ray then installs (downloading them) into a per-job virtualenv."""
+    requirements, which Ray then installs (downloading them) into a per-job virtualenv.
+    ``packages`` (pip requirements) and ``wheels`` (local .whl files, uploaded) are the
+    plugins the sweep's methods and envs come from (``plugin_packages``): Ray installs them
+    on every node before the job runs, so their entry points are found there."""
     env: dict[str, Any] = {
         "working_dir": working_dir,
         "env_vars": {"PYTHONUNBUFFERED": "1", "RAY_DISABLE_USAGE_STATS": "1",
                      **(env_vars or {})},
     }
-    if pip:
-        env["pip"] = {"packages": pinned_requirements(), "pip_check": False}
+    requirements = [*(pinned_requirements() if pip else []), *packages]
+    if requirements:
+        env["pip"] = {"packages": requirements, "pip_check": False}
+    if wheels:
+        env["py_modules"] = list(wheels)
     return env
 
 

@@ -1,4 +1,4 @@
-"""Stopping ``train`` and ``sweep`` cleanly on SIGINT and SIGTERM (issue 12, part 5).
+"""Stopping ``train`` and ``sweep`` cleanly on SIGINT and SIGTERM (docs/security.md).
 
 The first SIGINT or SIGTERM only records the signal: the command stops at its next safe
 point (``train``: after the current iteration; ``sweep``: once every running trial has

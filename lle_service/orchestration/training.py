@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from lle_service.checkpoints import write_checkpoint_files
-from lle_service.config import METHODS, Experiment
+from lle_service.config import Experiment, get_method
 from lle_service.rollout import rollout
 from lle_service.tracking import (
     RunTracker,
@@ -28,6 +28,7 @@ from lle_service.tracking import (
     mark_stale_runs,
     redact_uri,
     resolve_tracking_uri,
+    runs_table_url,
     secure_tracking_uri,
 )
 
@@ -57,6 +58,8 @@ class TrainResult:
     final_eval_return: float | None
     checkpoint: str | None
     history: list[dict[str, float]] = field(default_factory=list)
+    #: The MLflow UI page of the run's experiment on its runs table (``runs_table_url``).
+    mlflow_ui: str | None = None
 
 
 def evaluate(
@@ -98,7 +101,7 @@ def _progress_line(
 
 def init_ray(address: str | None = None) -> None:
     """Connect to ``address`` (or RAY_ADDRESS), else start a new Ray instance in this
-    process, bound to 127.0.0.1 (issue 12, part 6).
+    process, bound to 127.0.0.1 (docs/security.md).
 
     ``address="local"``: a bare ``ray.init()`` would *connect* to a cluster that ``ray
     start`` left on this machine (it reads /tmp/ray/ray_current_cluster), which is not what
@@ -304,13 +307,16 @@ def run_params(experiment: Experiment) -> dict[str, Any]:
     """The params of a training run: the resolved config, without what is not a
     hyperparameter of the run (the tracking URI and run name: the run's own attributes) and
     without sections its method does not read (``lle`` for methods without the LLE branch,
-    ``sac.auxiliary`` for methods without an auxiliary loss), so MLflow's params and its
-    parallel-coordinates view show what the run actually used."""
-    method = METHODS[experiment.method]
+    but for a second encoder's self-attention token sizes; ``sac.auxiliary`` for methods
+    without an auxiliary loss), so
+    MLflow's params and its parallel-coordinates view show what the run actually used (its
+    ``method_options`` as ``method_options.<field>``)."""
+    method = get_method(experiment.method)
     exclude: dict[str, Any] = {"tracking": {"uri", "run_name"}}
-    if not method.uses_lle:
-        exclude["lle"] = True
-    if not method.auxiliary:
+    if not method.uses_lle:  # a second encoder's self-attention reads the token sizes only
+        exclude["lle"] = (set(type(experiment.lle).model_fields) - {"token_size", "token_embed_dim"}
+                          if method.second_encoder_fusion == "self_attention" else True)
+    if not method.loss:
         exclude["sac"] = {"auxiliary"}
     return experiment.model_dump(mode="json", exclude=exclude)
 
@@ -421,6 +427,7 @@ def _train(experiment: Experiment, config: Any, uri: str | None, stop: Any,
         final_eval_return=state.eval_metrics.get("eval/episode_return_mean"),
         checkpoint=checkpoint_path,
         history=loop.history,
+        mlflow_ui=runs_table_url(uri, tracker.experiment_id) if tracker else None,
     )
 
 

@@ -1,5 +1,5 @@
 """``lle-service report``: the paper's figures and tables regenerated from MLflow, with
-statistics that hold at small n (issue 15).
+statistics that hold at small n.
 
     lle-service report --experiment NAME | --sweep-id ID [--tracking-uri URI] [--out DIR]
                        [--metric KEY] [--normalize reference|none] [--references PATH]
@@ -16,7 +16,9 @@ deterministic policy's evaluation return; scores are normalised per env by fixed
 scores (``references``: the random policy's measured return, the env's maximum), never by
 the compared runs. Sections: provenance, runs, references, learning curves, ablations, final
 scores per env, rliable aggregates across envs with performance profiles, IQM
-sample-efficiency curves, probabilities of improvement, hyperparameter sensitivity, local
+sample-efficiency curves, probabilities of improvement, hyperparameter sensitivity (a sampled
+sweep's: the best configuration per method, early-stopped trials, sensitivity and fANOVA
+importance of each sampled hyperparameter), local
 reconstruction error and attention maps from checkpoints, and a compute table. Only FINISHED
 runs that logged the metric are averaged; every other run is listed with the reason it was
 left out. Every cell with fewer than 5 runs is marked. The statistical definitions are in
@@ -26,7 +28,8 @@ left out. Every cell with fewer than 5 runs is marked. The statistical definitio
 Modules: ``commands`` (CLI: report, attention, references), ``build`` (``build_report``),
 ``context`` (options and what sections share), ``selection`` (which runs are averaged),
 ``provenance_check`` (commits and versions of the runs), ``references`` (the reference table),
-``sections`` and ``checkpoint_section`` (the page's sections), ``data`` (MLflow reads),
+``sections`` and ``checkpoint_section`` (the page's sections), ``tuning`` (a sampled sweep's
+configurations and its sections), ``importance`` (fANOVA), ``data`` (MLflow reads),
 ``stats`` (numbers), ``plots`` (figures), ``page`` (HTML and CSV), ``checkpoints`` and
 ``attention`` (analyses of a trained module). The report sits beside ``orchestration`` and
 never imports it.

@@ -48,8 +48,10 @@ from lle_service.report.sections import (
     sensitivity_section,
 )
 from lle_service.report.selection import place_runs, prepare_out_dir
+from lle_service.report.summary import summary_section
+from lle_service.report.tuning import sampled_sensitivity_section, tuning_of, tuning_section
 from lle_service.report.stats import TRAINING_METRIC, check_normalization
-from lle_service.tracking import redact_uri, resolve_tracking_uri
+from lle_service.tracking import redact_uri, resolve_tracking_uri, runs_table_url
 
 
 def resolve_references(
@@ -95,7 +97,8 @@ def build_report(options: ReportOptions) -> ReportResult:
     shown_uri = redact_uri(uri)
     client = MlflowClient(tracking_uri=uri)
     records = find_runs(client, options.source, shown_uri)
-    entries, excluded, swept = place_runs(records, options.metric)
+    tuning = tuning_of(records, options.metric)  # a sampled sweep's configurations
+    entries, excluded, swept = place_runs(records, options.metric, tuning)
     if not entries:
         reasons = "; ".join(f"{r.name}: {why}" for r, why in excluded)
         raise ReportError(f"{options.source.describe()} at {shown_uri} has {len(records)} "
@@ -114,24 +117,33 @@ def build_report(options: ReportOptions) -> ReportResult:
                         references, notes)
     ctx.page.text(f"Tracking URI {shown_uri}; headline metric {options.metric}; normalisation "
                   f"{options.normalization}.", note=True)
-    provenance_section(ctx, provenance)
-    runs_section(ctx, excluded)
-    references_section(ctx)
+    # The answer first: the summary, made from what the sections below compute, goes here;
+    # then the results in detail, then what they were computed from.
+    summary_at = len(ctx.page.parts)
     curves = curves_section(ctx)
     ablation_section(ctx, curves)
     scores = final_scores(ctx)
-    final_scores_section(ctx, scores, final_scores(ctx, success) if success else [])
-    aggregate_section(ctx, scores)
+    per_env = final_scores_section(ctx, scores, final_scores(ctx, success) if success else [])
+    across = aggregate_section(ctx, scores)
     sample_efficiency_section(ctx)
-    improvement_section(ctx, scores)
+    improvements = improvement_section(ctx, scores)
     sensitivity_section(ctx, scores)
+    if tuning is not None:
+        tuning_section(ctx, tuning)
+        sampled_sensitivity_section(ctx, tuning)
     if options.checkpoints:
         checkpoint_section(ctx, client)
     compute_section(ctx)
+    provenance_section(ctx, provenance)
+    runs_section(ctx, excluded)
+    references_section(ctx)
     notes_section(ctx)
+    with ctx.page.inserting_at(summary_at):
+        summary_section(ctx, provenance, len(excluded), per_env, across, improvements)
     page = ctx.page.write(out / PAGE_FILE)
-    run_id = None
+    run_id = mlflow_ui = None
     if options.log:
-        run_id = log_report_run(client, reports_experiment_id(client, records), out,
-                                options.source)
-    return ReportResult(out, page, entries, excluded, run_id)
+        reports_id = reports_experiment_id(client, records)
+        run_id = log_report_run(client, reports_id, out, options.source)
+        mlflow_ui = runs_table_url(shown_uri, reports_id)
+    return ReportResult(out, page, entries, excluded, run_id, mlflow_ui)

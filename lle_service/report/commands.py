@@ -80,7 +80,8 @@ def run_report(args: argparse.Namespace) -> int:
     for record, reason in result.excluded:
         print(f"left out {record.name} ({record.run_id}): {reason}")
     if result.report_run_id:
-        print(f"logged to MLflow report run {result.report_run_id} under report/")
+        print(f"logged to MLflow report run {result.report_run_id} under report/; its "
+              f"experiment's runs: {result.mlflow_ui}")
     return 0
 
 
@@ -190,14 +191,16 @@ def register_attention(p: argparse.ArgumentParser) -> None:
 
 def run_references(args: argparse.Namespace) -> int:
     from lle_service.config.schema import PROTOCOL_PRESETS
-    from lle_service.envs import known_env_names
+    from lle_service.envs import get_env_spec
     from lle_service.report import references as refs
 
-    unknown = [name for name in args.envs if name not in known_env_names()]
-    if unknown:  # before any env is built
-        print(f"error: env: unknown environment(s) {', '.join(unknown)}; see `lle-service envs`",
-              file=sys.stderr)
-        return 2
+    for name in args.envs:  # every name checked before any env is built or rolled out
+        try:
+            get_env_spec(name)  # built in, installed by a plugin, or a gymnasium:<id>
+        except (KeyError, ValueError) as err:
+            print(f"error: env: {name!r}: {str(err).splitlines()[0]}; see `lle-service envs`",
+                  file=sys.stderr)
+            return 2
     horizon = args.horizon if args.horizon is not None else PROTOCOL_PRESETS[args.protocol][
         "horizon"]
     table = Path(args.table)

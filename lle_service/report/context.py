@@ -70,6 +70,8 @@ class ReportResult:
     included: list[Entry]
     excluded: list[tuple[RunRecord, str]]
     report_run_id: str | None
+    #: The MLflow UI page of the report run's experiment on its runs table.
+    mlflow_ui: str | None = None
 
 
 @dataclass

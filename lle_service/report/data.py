@@ -12,10 +12,16 @@ from mlflow.entities import Run, ViewType
 from mlflow.tracking import MlflowClient
 
 from lle_service.report.stats import Series, series_from_points
-from lle_service.tracking import ensure_experiment
+from lle_service.tracking import RunsView, ensure_experiment
 
 #: Tag that marks a report run (never read back as a training run).
 REPORT_TAG = "lle_service.report"
+#: What a report run was made of (``RunSource.describe``).
+SOURCE_TAG = "lle_service.report.source"
+#: The runs table of ``<name>-reports`` in MLflow's UI (``tracking.ensure_experiment``):
+#: a report run has no method, seed or metric; what tells two apart is what they were
+#: made of.
+REPORT_VIEW = RunsView("lle-service reports", (("tags", SOURCE_TAG, 320),))
 #: Tags a training run must carry to be placed in the report.
 REQUIRED_TAGS = ("env", "method", "seed")
 THROUGHPUT_METRICS = ("perf/env_steps_per_s", "perf/updates_per_s")
@@ -119,8 +125,22 @@ def find_runs(client: MlflowClient, source: RunSource, uri: str) -> list[RunReco
     return records
 
 
+#: A run its sweep's scheduler stopped: KILLED with this tag (``orchestration.sweep.
+#: mlflow_status``), never a completed run.
+END_REASON_TAG = "lle_service.end_reason"
+EARLY_STOPPED = "early_stopped"
+
+
+def early_stopped(record: RunRecord) -> bool:
+    return record.tags.get(END_REASON_TAG) == EARLY_STOPPED
+
+
 def exclusion_reason(record: RunRecord, metric: str) -> str | None:
     """Why a run is left out of every average (None: it is included)."""
+    if early_stopped(record):
+        by = record.tags.get("lle_service.early_stopped_by", "its scheduler")
+        at = record.tags.get("lle_service.stopped_at_env_steps", "?")
+        return f"early stopped by {by} at {at} env steps (not a completed run)"
     if record.status != "FINISHED":
         return f"status {record.status}"
     missing = [tag for tag in REQUIRED_TAGS if tag not in record.tags]
@@ -172,8 +192,8 @@ def download_checkpoint(client: MlflowClient, record: RunRecord, into: Path) -> 
 
 
 #: Report runs go to the experiment ``<name>-reports`` of the experiment they describe, so that
-#: the trials' own experiment lists only trials (issue 11 part 3: report runs must not mix
-#: with trials by default).
+#: the trials' own experiment lists only trials (a search of it never mixes report runs
+#: with trials).
 REPORTS_SUFFIX = "-reports"
 
 
@@ -186,7 +206,8 @@ def reports_experiment_id(client: MlflowClient, records: list[RunRecord]) -> str
     source = client.get_experiment(max(counts, key=lambda key: counts[key]))
     return ensure_experiment(
         client, source.name + REPORTS_SUFFIX,
-        f"lle-service report runs of the experiment '{source.name}' (one run per report).")
+        f"lle-service report runs of the experiment '{source.name}' (one run per report).",
+        view=REPORT_VIEW)
 
 
 def log_report_run(
@@ -197,7 +218,7 @@ def log_report_run(
     returns its id."""
     name = f"report-{time.strftime('%Y%m%d-%H%M%S')}"
     tags = {REPORT_TAG: "1", "mlflow.runName": name,
-            "lle_service.report.source": source.describe()}
+            SOURCE_TAG: source.describe()}
     run = client.create_run(experiment_id, run_name=name, tags=tags)
     try:
         client.log_artifacts(run.info.run_id, str(out_dir), "report")

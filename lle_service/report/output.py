@@ -1,5 +1,5 @@
 """Where ``report`` and ``attention`` write: an ``--out`` folder from which they never delete
-anything they did not write (issue 12, part 4).
+anything they did not write (docs/security.md).
 
 ``check_out_dir`` runs before any work and refuses, with one line, an ``--out`` that is not
 a folder (a file, a pipe, a link to one) and a non-empty folder without our manifest. The

@@ -6,7 +6,7 @@ with its text kept as text (small files; the labels stay searchable). Axes carry
 method in every figure of a report: the paper's methods have fixed colours, others take the
 remaining palette entries in sorted order. A line or interval over fewer than
 :data:`~lle_service.report.stats.MIN_RUNS` runs gets no CI band (curves) or a hatched,
-labelled bar (intervals): its CI is not meaningful (issue 15).
+labelled bar (intervals): its CI is not meaningful.
 """
 
 from __future__ import annotations
@@ -343,5 +343,46 @@ def histogram_figure(errors: dict[str, np.ndarray], colours: dict[str, str], tit
     ax.set_ylabel("fraction of states per bin")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+@dataclass(frozen=True)
+class ScatterSeries:
+    """One method's completed trials in a sampled-sensitivity panel: hyperparameter values,
+    final scores, and their binned means (``stats.binned_means``)."""
+
+    method: str
+    x: list[float]
+    y: list[float]
+    bins: list[Any]
+
+
+def sampled_sensitivity_figure(panels: dict[str, list[ScatterSeries]], log: dict[str, bool],
+                               colours: dict[str, str], ylabel: str, suptitle: str,
+                               path: Path) -> Path:
+    """One panel per sampled hyperparameter: every completed trial's final score (points)
+    and the binned mean with its 95% t-interval (line with error bars; none for a bin of
+    one trial); a log axis for a log-sampled hyperparameter."""
+    fig, axes = _figure(nrows=1, ncols=len(panels), figsize=(4.5 * len(panels), 3.8),
+                        squeeze=False)
+    for ax, (param, series) in zip(axes[0], panels.items()):
+        for s in series:
+            colour = colours[s.method]
+            ax.scatter(s.x, s.y, color=colour, alpha=0.45, s=14,
+                       label=f"{s.method} (n={len(s.x)})")
+            centers = [b.center for b in s.bins]
+            means = [b.mean for b in s.bins]
+            err = np.array([[b.mean - b.ci_low, b.ci_high - b.mean] for b in s.bins]).T
+            ax.errorbar(centers, means, yerr=np.nan_to_num(err), color=colour, marker="s",
+                        capsize=3, linewidth=1.2)
+        if log.get(param):
+            ax.set_xscale("log")
+        ax.set_xlabel(param + (" (log scale)" if log.get(param) else ""))
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{suptitle}\npoints: completed trials; squares: binned mean +- 95% "
+                 "t-interval", fontsize=9)
     fig.tight_layout()
     return _save(fig, path)

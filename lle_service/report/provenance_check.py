@@ -1,4 +1,4 @@
-"""What code the aggregated runs ran (issue 15): their commits, dirty flags and stack
+"""What code the aggregated runs ran: their commits, dirty flags and stack
 versions (the tags :mod:`lle_service.provenance` puts on every run), grouped for the report
 page, and the check that refuses to aggregate a mix unless told to.
 

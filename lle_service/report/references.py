@@ -1,4 +1,4 @@
-"""Fixed per-environment reference scores that ``lle-service report`` normalises by (issue 15).
+"""Fixed per-environment reference scores that ``lle-service report`` normalises by.
 
 A report normalises an env's evaluation returns as ``(score - random) / (upper - random)``
 with two references that never depend on the runs being compared (so adding a method never
@@ -136,10 +136,11 @@ def default_horizon(env: str) -> int | None:
     env this version does not register (its runs are then never normalised)."""
     import gymnasium as gym
 
-    from lle_service.envs import ENV_REGISTRY
+    from lle_service.envs import get_env_spec
 
-    spec = ENV_REGISTRY.get(env)
-    if spec is None:
+    try:  # a built-in, a plugin's env, or a gymnasium:<id> (its registered TimeLimit)
+        spec = get_env_spec(env)
+    except (KeyError, ValueError):
         return None
     horizon = spec.effective_horizon(None)
     if horizon is None and spec.family == "gymnasium":

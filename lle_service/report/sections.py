@@ -1,7 +1,7 @@
 """The report's sections from MLflow data: provenance, runs, references, learning curves,
 ablations, final scores, rliable aggregates, performance profiles, IQM sample-efficiency
 curves, probabilities of improvement, sensitivity and compute. Every table row and figure
-element over fewer than ``MIN_RUNS`` runs is marked (issue 15)."""
+element over fewer than ``MIN_RUNS`` runs is marked."""
 
 from __future__ import annotations
 
@@ -68,10 +68,8 @@ from lle_service.report.stats import (
 
 
 def provenance_section(ctx: ReportContext, summary: ProvenanceSummary) -> None:
-    """The commits and versions of the aggregated runs; a mix, dirty code and unknown
-    commits are boxed warnings at the top of the page."""
-    for line in summary.warnings():
-        ctx.page.warning(line)
+    """The commits and versions of the aggregated runs (a mix, dirty code and unknown
+    commits are boxed warnings in the page's summary: ``report.summary``)."""
     names = [tag.removeprefix("version.") for tag in VERSION_TAGS]
     header = ["commit", "runs", "dirty_runs", *names, "example_runs"]
     rows = [[g.commit, len(g.runs), g.dirty_runs, *(v for _, v in g.versions),
@@ -266,9 +264,10 @@ def _estimate_header(names: tuple[str, ...]) -> list[str]:
 
 
 def final_scores_section(ctx: ReportContext, scores: list[FinalScore],
-                         success: list[FinalScore]) -> None:
+                         success: list[FinalScore]) -> list[dict[str, object]]:
     """Per run (CSV) and per env x variant: IQM, median, mean of the raw final scores with
-    stratified-bootstrap CIs within the env, and the normalised mean where referenced."""
+    stratified-bootstrap CIs within the env, and the normalised mean where referenced.
+    Returns the headline metric's per-env rows (the page's summary shows them)."""
     opts = ctx.options
     header = ["env", "variant", "method", "seed", "run_id", "metric", "budget_step", "score",
               "normalized_score", "interpolated"]
@@ -285,6 +284,7 @@ def final_scores_section(ctx: ReportContext, scores: list[FinalScore],
                   f"over runs with stratified-bootstrap 95% CIs ({opts.bootstrap_reps} reps, "
                   f"seed {opts.bootstrap_seed}); highlighted rows have n < {MIN_RUNS} runs and "
                   "their CIs are not meaningful.", note=True)
+    headline: list[dict[str, object]] = []
     for title, metric, group in (("", opts.metric, scores),
                                  ("success rate: ", success_metric_for(opts.metric), success)):
         if not group:
@@ -292,12 +292,15 @@ def final_scores_section(ctx: ReportContext, scores: list[FinalScore],
         table_rows, marks = per_env_rows(ctx, group)
         table_header = ["env", "variant", "n", "budget_step", *_estimate_header(RAW_AGGREGATES),
                         "normalized_mean", "small_n"]
+        if not title:
+            headline = [dict(zip(table_header, row)) for row in table_rows]
         name = "final_scores_per_env.csv" if not title else "final_success_per_env.csv"
         if title:
             ctx.page.heading(f"Final {metric} per env", 3)
         ctx.page.table(table_header, table_rows,
                        write_csv(ctx.table(name), table_header, table_rows), marks)
     ctx.page.csv_link(path)
+    return headline
 
 
 def per_env_rows(ctx: ReportContext, scores: list[FinalScore]) -> tuple[list[list[object]],
@@ -333,16 +336,17 @@ def _by_variant(scores: list[FinalScore]) -> dict[str, list[FinalScore]]:
     return group_by(sorted(scores, key=lambda s: s.entry.variant), lambda s: s.entry.variant)
 
 
-def aggregate_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
+def aggregate_section(ctx: ReportContext, scores: list[FinalScore]) -> list[dict[str, object]]:
     """rliable IQM, median, mean and optimality gap of the normalised final scores across
-    the referenced envs, per variant; and the performance profiles."""
+    the referenced envs, per variant; and the performance profiles. Returns the rows of
+    aggregates.csv (the page's summary shows them)."""
     opts = ctx.options
     referenced = ctx.referenced_envs
     ctx.page.heading("Aggregate performance across envs (rliable)")
     if not referenced:
         ctx.page.warning("No env has fixed references (or --normalize none): nothing is "
                          "aggregated across envs; see the per-env final scores above.")
-        return
+        return []
     normalised = [s for s in scores if s.normalized is not None]
     by_variant = _by_variant(normalised)
     rows, marks, figure_rows, matrices = [], [], [], {}
@@ -377,6 +381,7 @@ def aggregate_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
                                        f"Across {', '.join(referenced)}",
                                        ctx.figure("aggregates.png")), "aggregates")
         profile_section(ctx, matrices)
+    return [dict(zip(header, row)) for row in rows]
 
 
 def profile_section(ctx: ReportContext, matrices: dict[str, tuple[str, np.ndarray]]) -> None:
@@ -479,8 +484,9 @@ def sample_efficiency_section(ctx: ReportContext) -> None:
 # ---- probability of improvement --------------------------------------------------------
 
 
-def improvement_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
-    """P(sac_lle variant > other variant) on raw final scores over their common envs."""
+def improvement_section(ctx: ReportContext, scores: list[FinalScore]) -> list[dict[str, object]]:
+    """P(sac_lle variant > other variant) on raw final scores over their common envs.
+    Returns the rows of probability_of_improvement.csv (the page's summary shows them)."""
     opts = ctx.options
     by_variant = _by_variant(scores)
     envs_of = {v: sorted({s.entry.run.env for s in group}) for v, group in by_variant.items()}
@@ -511,7 +517,7 @@ def improvement_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
             marks.append(bool(note))
             figure_rows.append((f"P({x} > {y})", est, enough_runs(n) and not uninformative))
     if not rows:
-        return
+        return []
     header = ["x", "y", "envs", "runs_x", "runs_y", "probability_of_improvement", "ci_low",
               "ci_high", "warning"]
     ctx.page.heading("Probability of improvement")
@@ -526,6 +532,7 @@ def improvement_section(ctx: ReportContext, scores: list[FinalScore]) -> None:
     ctx.page.image(improvement_figure(figure_rows, ctx.colours[PROPOSED_METHOD],
                                       ctx.figure("probability_of_improvement.png")),
                    "probability of improvement")
+    return [dict(zip(header, row)) for row in rows]
 
 
 # ---- sensitivity, compute, notes -------------------------------------------------------

@@ -1,5 +1,6 @@
 """Which runs a report averages: finished runs with the metric, newest of each env,
-variant and seed; everything else is listed with its reason."""
+variant and seed (of a sampled sweep: the best configuration's, ``tuning``); everything else
+is listed with its reason."""
 
 from __future__ import annotations
 
@@ -18,32 +19,39 @@ from lle_service.report.stats import (
 )
 
 if TYPE_CHECKING:
-    pass
+    from lle_service.report.tuning import Tuning
 
 # ---- selecting runs -------------------------------------------------------------------
 from lle_service.report.context import Entry
 
 
-def swept_by_group(records: list[RunRecord]) -> dict[tuple[str, str], list[str]]:
-    """{(env, method): the params swept among its runs}."""
+def swept_by_group(records: list[RunRecord], tuning: "Tuning | None" = None
+                   ) -> dict[tuple[str, str], list[str]]:
+    """{(env, method): the params swept among its runs} (a sampled sweep's sampled params
+    are not: its configurations are compared in the tuning section)."""
     groups = group_by(records, lambda r: (r.env, r.method))
-    return {key: swept_params([r.params for r in runs]) for key, runs in groups.items()}
+    return {key: [p for p in swept_params([r.params for r in runs])
+                  if tuning is None or not tuning.is_param(p)]
+            for key, runs in groups.items()}
 
 
 def place_runs(
-    records: list[RunRecord], metric: str
+    records: list[RunRecord], metric: str, tuning: "Tuning | None" = None
 ) -> tuple[list[Entry], list[tuple[RunRecord, str]], dict[tuple[str, str], list[str]]]:
     """(included entries, excluded runs with reasons, swept params per (env, method)).
-    Of several finished runs with the same env, variant and seed, the newest is kept."""
+    Of several finished runs with the same env, variant and seed, the newest is kept; of a
+    sampled sweep (``tuning``), only the best configuration's runs of each method."""
     excluded: list[tuple[RunRecord, str]] = []
     candidates: list[RunRecord] = []
     for record in records:
         reason = exclusion_reason(record, metric)
+        if reason is None and tuning is not None:
+            reason = tuning.exclusion(record)
         if reason is None:
             candidates.append(record)
         else:
             excluded.append((record, reason))
-    swept = swept_by_group(candidates)
+    swept = swept_by_group(candidates, tuning)
     newest: dict[tuple[str, str, int], Entry] = {}
     for record in candidates:  # oldest first
         values = {p: record.params.get(p, "-") for p in swept[(record.env, record.method)]}
@@ -58,7 +66,7 @@ def place_runs(
 def prepare_out_dir(out: Path) -> Path:
     """The folder a report is built in: it must be empty (the command line builds in a
     fresh staging folder and publishes it to --out: ``report.output``). Nothing is ever
-    deleted here (issue 12, part 4)."""
+    deleted here (docs/security.md)."""
     out.mkdir(parents=True, exist_ok=True)
     if any(out.iterdir()):
         raise ReportError(f"{out} is not empty; a report is built in an empty folder")

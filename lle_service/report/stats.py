@@ -3,7 +3,7 @@ rliable aggregates with stratified-bootstrap CIs, performance profiles, IQM samp
 curves, probabilities of improvement, sensitivity and the compute table.
 
 Plain numpy (and rliable) on plain data: nothing here talks to MLflow or draws. Definitions
-(issue 15; rliable: Agarwal et al., "Deep RL at the Edge of the Statistical Precipice",
+(rliable: Agarwal et al., "Deep RL at the Edge of the Statistical Precipice",
 NeurIPS 2021):
 
 * **Headline metric**: ``eval/episode_return_mean``, the mean undiscounted return of the
@@ -74,7 +74,7 @@ DEFAULT_METRIC = "eval/episode_return_mean"
 #: The secondary curve (stochastic training policy).
 TRAINING_METRIC = "train/episode_return_mean"
 NORMALIZATIONS = ("reference", "none")
-#: Normalisations that are refused, and why (issue 15).
+#: Normalisations that are refused, and why.
 REFUSED_NORMALIZATIONS = {
     "minmax": "min-max over the compared runs is not offered: it pins each env's best and "
               "worst run to 1 and 0 and moves every score when a method is added",
@@ -394,4 +394,55 @@ def group_by(items: Sequence[T], key: Callable[[T], K]) -> dict[K, list[T]]:
     out: dict[K, list[T]] = {}
     for item in items:
         out.setdefault(key(item), []).append(item)
+    return out
+
+
+@dataclass(frozen=True)
+class Bin:
+    """Scores of the runs whose hyperparameter value lies in [low, high]: their mean and a
+    95% t-interval of it (NaN with fewer than 2 runs)."""
+
+    low: float
+    high: float
+    center: float
+    n: int
+    mean: float
+    ci_low: float
+    ci_high: float
+
+
+def binned_means(x: Sequence[float], y: Sequence[float], *, log: bool,
+                 bins: int | None = None) -> list[Bin]:
+    """``y`` against ``x`` in equal-width bins of x (of log10 x with ``log``), empty bins
+    left out. Default: one bin per 4 runs, 2 to 8 bins. The interval is mean +- t(0.975,
+    n - 1) * SE (a t-interval: a handful of runs per bin)."""
+    from scipy import stats as scipy_stats
+
+    xs = np.asarray(x, dtype=float)
+    ys = np.asarray(y, dtype=float)
+    if xs.size == 0:
+        return []
+    scale = np.log10(xs) if log else xs
+    count = bins or int(min(8, max(2, xs.size // 4)))
+    lo, hi = float(scale.min()), float(scale.max())
+    if hi == lo:
+        hi = lo + 1e-12
+    edges = np.linspace(lo, hi, count + 1)
+    index = np.clip(np.searchsorted(edges, scale, side="right") - 1, 0, count - 1)
+    out = []
+    for b in range(count):
+        values = ys[index == b]
+        if values.size == 0:
+            continue
+        mean, se = mean_and_se(values.tolist())
+        if values.size >= 2:
+            half = float(scipy_stats.t.ppf(0.975, values.size - 1)) * se
+        else:
+            half = math.nan
+        low, high = edges[b], edges[b + 1]
+        center = (low + high) / 2
+        if log:
+            low, high, center = 10 ** low, 10 ** high, 10 ** center
+        out.append(Bin(float(low), float(high), float(center), int(values.size), mean,
+                       mean - half, mean + half))
     return out

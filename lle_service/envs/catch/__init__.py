@@ -1,6 +1,7 @@
 """Dexterous Gym's two-hand Shadow Hand tasks re-created on gymnasium-robotics' hand model.
 
-* :mod:`.tasks`: the spec's numbers as data (scenes, objects, the task list);
+* :mod:`.tasks`: the numbers of the catch task specification (``docs/environments.md``) as
+  data (scenes, objects, the task list);
 * :mod:`.scene`: the ``mujoco.MjSpec`` scene builder;
 * :mod:`.env`: :class:`~.env.CatchEnv`, the goal-conditioned env;
 * :mod:`.flatten`: :class:`~.flatten.FlattenGoalObservation`, observation + desired goal as one

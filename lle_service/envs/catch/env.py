@@ -3,10 +3,11 @@
 A goal-conditioned ``gymnasium.Env`` (the gymnasium-robotics ``GoalEnv`` interface: dict
 observation ``observation`` / ``achieved_goal`` / ``desired_goal``, batched
 ``compute_reward(achieved_goal, desired_goal, info)``, ``compute_terminated`` /
-``compute_truncated``) that re-creates the tasks of ``shared/specs/dexterous-catch-tasks.md``
-from their tabulated facts; see ``docs/environments.md`` for the layouts and for what differs
-from the original. It subclasses ``gymnasium.Env`` rather than gymnasium-robotics' ``GoalEnv``
-because importing ``gymnasium_robotics`` registers its whole suite and prints to stderr.
+``compute_truncated``) that re-creates the tasks of the catch task specification in
+``docs/environments.md`` (the §C numbers below are its subsections), which also says what
+differs from the original. It subclasses ``gymnasium.Env`` rather than gymnasium-robotics'
+``GoalEnv`` because importing ``gymnasium_robotics`` registers its whole suite and prints to
+stderr.
 
 The env never terminates and has no time limit of its own: the gymnasium ids add
 ``TimeLimit(75)`` and the registry adds the requested horizon, both as ``truncated``. It is
@@ -67,7 +68,7 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def goal_distance(
     achieved_goal: np.ndarray, desired_goal: np.ndarray, *, ignore_rotation: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Position and rotation distances between 7-d goals (position, quaternion), batched (§9).
+    """Position and rotation distances between 7-d goals (position, quaternion), batched (§C9).
 
     ``d_pos`` is the Euclidean distance of the positions. ``d_rot = 2 arccos(clip(w, -1, 1))``
     with ``w`` the scalar part of ``a_q * conj(b_q)``, i.e. the dot product of the two
@@ -85,7 +86,7 @@ def goal_distance(
 
 
 def random_rotation(rng: np.random.Generator, axis: np.ndarray | None = None) -> np.ndarray:
-    """The original's random rotation (§7, §8.1): angle ~ U[-pi, pi], axis ~ U[-1, 1]^3.
+    """The original's random rotation (§C7, §C8.1): angle ~ U[-pi, pi], axis ~ U[-1, 1]^3.
 
     Not uniform over SO(3) (the axis is drawn in a cube); ``w >= 0`` always. A given ``axis``
     (e.g. (0, 0, 1) for ``target_rotation="z"``) replaces the random one.
@@ -209,7 +210,7 @@ class CatchEnv(gym.Env):
         desired_goal: np.ndarray,
         info: Mapping[str, Any] | None = None,
     ) -> np.ndarray:
-        """The reward of §9 for (batches of) 7-d goals; what ``step`` returns (HER-safe).
+        """The reward of §C9 for (batches of) 7-d goals; what ``step`` returns (HER-safe).
 
         Dense: ``exp(-c * (m * d_pos + d_rot))`` (c = 0.2, m = 50 for catch tasks; c = 1,
         m = 20 for hand-over), in (0, 1]. Sparse: ``success - 1``, in {-1, 0}.
@@ -246,7 +247,7 @@ class CatchEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Reset the simulation (§8), then sample the goal (§7); returns ``(obs, {})``."""
+        """Reset the simulation (§C8), then sample the goal (§C7); returns ``(obs, {})``."""
         del options  # the tasks take no reset options
         super().reset(seed=seed)
         for _ in range(MAX_RESET_ATTEMPTS):
@@ -265,7 +266,7 @@ class CatchEnv(gym.Env):
     def step(
         self, action: np.ndarray
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        """Absolute control of every actuator for 20 substeps (§6.1, §10)."""
+        """Absolute control of every actuator for 20 substeps (§C6.1, §C10)."""
         if self.goal is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         self._apply_action(action)
@@ -295,7 +296,7 @@ class CatchEnv(gym.Env):
         )
 
     def _reset_simulation(self) -> bool:
-        """One reset attempt; False if the simulator reported a divergence (§8.1 step 4)."""
+        """One reset attempt; False if the simulator reported a divergence (§C8.1 step 4)."""
         mujoco.mj_resetData(self.model, self.data)  # time 0, qpos0, qvel 0, act 0, warnings 0
         obj = self.object
         if self.layout.settle:
@@ -321,7 +322,7 @@ class CatchEnv(gym.Env):
         return not any(self.data.warning[w].number for w in _DIVERGENCE_WARNINGS)
 
     def sample_goal(self) -> np.ndarray:
-        """A goal for the object's current position (§7), drawn from ``self.np_random``.
+        """A goal for the object's current position (§C7), drawn from ``self.np_random``.
 
         The position is uniform in the goal box whose centre is farther from the object (ties:
         box 2); the orientation follows ``target_rotation``. ``reset`` calls this after settling.
@@ -341,7 +342,7 @@ class CatchEnv(gym.Env):
         return np.concatenate([goal_pos, goal_quat])
 
     def _get_obs(self) -> dict[str, np.ndarray]:
-        """§6.2: hand A qpos, qvel, hand B qpos, qvel, object qpos (7), qvel (6)."""
+        """§C6.2: hand A qpos, qvel, hand B qpos, qvel, object qpos (7), qvel (6)."""
         qpos, qvel = self.data.qpos, self.data.qvel
         parts = []
         for prefix in HAND_PREFIXES:

@@ -1,16 +1,17 @@
 """Build a two-hand catch scene with ``mujoco.MjSpec`` from gymnasium-robotics' Shadow Hand.
 
-The hand is gymnasium-robotics' model, unchanged (spec §3.1): each hand is the
+The hand is gymnasium-robotics' model, unchanged (§C3.1): each hand is the
 ``robot0:hand mount`` subtree of a freshly loaded ``hand/manipulate_block.xml`` (which includes
 ``shared.xml``, ``shared_asset.xml`` and ``robot.xml``), attached under a prefix (``A_``, ``B_``)
 so that its 24 joints, 20 actuators, 44 tendons, 19 contact pairs and 29 sensors come along,
-renamed. On top of that the builder adds only what the spec tabulates: the mount poses, the six
-base joints and actuators per mount, the floor, the object and the goal marker. The original
-scene files are not used (they are unlicensed); every number comes from :mod:`.tasks`.
+renamed. On top of that the builder adds only what the catch task specification
+(``docs/environments.md``, §C1 to §C11) tabulates: the mount poses, the six base joints and
+actuators per mount, the floor, the object and the goal marker. The original scene files are
+not used (they are unlicensed); every number comes from :mod:`.tasks`.
 
 Model layout (scenes with base DoF): qpos = hand A (6 base + 24), hand B (6 + 24), object free
 joint (7): nq = 67, nv = 66. Actuators: hand A's 20, hand B's 20, hand B's 6 base, hand A's 6
-base (nu = 52), which is exactly the original action order (§6.1). Hand-over has no base DoF:
+base (nu = 52), which is exactly the original action order (§C6.1). Hand-over has no base DoF:
 nq = 55, nu = 40. The goal marker ``target`` is a mocap body with collisions off, so it has no
 qpos, never touches anything and never falls (the original's free-falling target only made sense
 with a render callback).
@@ -77,7 +78,7 @@ def _load_hand() -> mujoco.MjSpec:
 
 
 def _add_base_joints(mount: mujoco.MjsBody, prefix: str) -> None:
-    """The six base joints of §4 on ``mount``, anchored at its origin, along its local axes.
+    """The six base joints of §C4 on ``mount``, anchored at its origin, along its local axes.
 
     They take MuJoCo's built-in defaults (no armature, no friction loss), not the hand's asset
     class, and are declared unlimited: MuJoCo 2.0 ignored the original's +-1 range (``limited``
@@ -98,7 +99,7 @@ def _add_base_joints(mount: mujoco.MjsBody, prefix: str) -> None:
 
 
 def _add_base_actuators(spec: mujoco.MjSpec, prefix: str) -> None:
-    """The six "general" base actuators of §4: F = g*u - k*q, ctrl in [-1, 1], no force limit."""
+    """The six "general" base actuators of §C4: F = g*u - k*q, ctrl in [-1, 1], no force limit."""
     for dof in BASE_DOFS:
         spec.add_actuator(
             name=base_actuator_name(prefix, dof.name),
@@ -181,7 +182,7 @@ def build_scene_spec(layout: SceneLayout, obj: ObjectKind) -> mujoco.MjSpec:
         if layout.base_dof:
             _add_base_joints(mount, prefix)
     if layout.base_dof:
-        # Base actuators B before A: the original's action order (§6.1, quirk 2).
+        # Base actuators B before A: the original's action order (§C6.1).
         for prefix in reversed(HAND_PREFIXES):
             _add_base_actuators(spec, prefix)
     _add_object(spec, layout, obj)

@@ -1,14 +1,16 @@
-"""The catch and hand-over tasks as data: every number of ``shared/specs/dexterous-catch-tasks.md``.
+"""The catch and hand-over tasks as data: every number of the catch task specification in
+``docs/environments.md``.
 
 Nothing here runs MuJoCo. The scene builder (:mod:`.scene`) turns a :class:`SceneLayout` and an
 :class:`ObjectKind` into a model, and the env (:mod:`.env`) reads the reset, goal and reward
 parameters from the same two objects. Keeping the numbers in one table-like module lets a reader
-check them against the spec line by line (the section numbers below are the spec's).
+check them against the specification line by line (the section numbers below, §C1 to §C11,
+are its subsections).
 
-Roles (spec §3.2): **hand A** (attach prefix ``A_``) is the catcher, **hand B** (prefix ``B_``)
+Roles (§C3.2): **hand A** (attach prefix ``A_``) is the catcher, **hand B** (prefix ``B_``)
 the thrower. In catch tasks the object starts on hand B and the goal lies at hand A; in hand-over
 the object starts on hand A and the goal lies at hand B. Goal box 1 is the box next to the
-object's start, box 2 the one at the other hand (§7).
+object's start, box 2 the one at the other hand (§C7).
 """
 
 from __future__ import annotations
@@ -21,17 +23,17 @@ Quat = tuple[float, float, float, float]
 #: An axis-aligned box: (x_lo, x_hi), (y_lo, y_hi), (z_lo, z_hi).
 Box3 = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 
-#: Episode length of every task (§1); the gymnasium ids' TimeLimit and the registry default.
+#: Episode length of every task (§C1); the gymnasium ids' TimeLimit and the registry default.
 MAX_EPISODE_STEPS = 75
-#: Physics timestep and substeps per env step (§2): dt = 0.04 s, 25 Hz control.
+#: Physics timestep and substeps per env step (§C2): dt = 0.04 s, 25 Hz control.
 TIMESTEP = 0.002
 N_SUBSTEPS = 20
-#: Solver iterations (§2; MuJoCo 3's default is 100, the original scenes set 20).
+#: Solver iterations (§C2; MuJoCo 3's default is 100, the original scenes set 20).
 SOLVER_ITERATIONS = 20
-#: Zero-action env steps of the §8.1 settling phase (10 x 20 substeps = 0.4 s).
+#: Zero-action env steps of the §C8.1 settling phase (10 x 20 substeps = 0.4 s).
 SETTLE_STEPS = 10
 
-#: The 24 joints of one gymnasium-robotics Shadow Hand in body (= qpos = observation) order (§5).
+#: The 24 joints of one gymnasium-robotics Shadow Hand in body (= qpos = observation) order (§C5).
 HAND_JOINTS: tuple[str, ...] = (
     "WRJ1", "WRJ0",
     "FFJ3", "FFJ2", "FFJ1", "FFJ0",
@@ -44,7 +46,7 @@ HAND_JOINTS: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class BaseDof:
-    """One of the six "arm" joints added to each mount body, and its actuator (§4).
+    """One of the six "arm" joints added to each mount body, and its actuator (§C4).
 
     Attributes:
         name: suffix of the joint (``Translation_x`` ...); the scene names it
@@ -64,7 +66,7 @@ class BaseDof:
     stiffness: float
 
 
-#: The base joints in the order they are added to each mount (their qpos order, §4).
+#: The base joints in the order they are added to each mount (their qpos order, §C4).
 BASE_DOFS: tuple[BaseDof, ...] = (
     BaseDof("Translation_x", True, (1.0, 0.0, 0.0), 400.0, 100.0, 500.0),
     BaseDof("Translation_y", True, (0.0, 1.0, 0.0), 400.0, 100.0, 500.0),
@@ -74,13 +76,13 @@ BASE_DOFS: tuple[BaseDof, ...] = (
     BaseDof("Rotation_z", False, (0.0, 0.0, 1.0), 100.0, 200.0, 1000.0),
 )
 #: The base joints' declared range (m or rad). Declared but *not* enforced (``limited=false``):
-#: MuJoCo 2.0 ignored it (``limited`` defaulted to false), MuJoCo 3 would enforce it (§4, §14).
+#: MuJoCo 2.0 ignored it (``limited`` defaulted to false), MuJoCo 3 would enforce it (§C4, §C11).
 BASE_RANGE = (-1.0, 1.0)
 
 
 @dataclass(frozen=True)
 class MountPose:
-    """World pose of a ``robot0:hand mount`` body (§3.3).
+    """World pose of a ``robot0:hand mount`` body (§C3.3).
 
     ``euler`` is MuJoCo's default ``xyz`` sequence in radians, with the original's rounded
     constants (1.5708, 3.14159, and 3.14 for overarm hand B), so the compiled quaternions equal
@@ -101,17 +103,17 @@ class SceneLayout:
 
     Attributes:
         name: ``underarm``, ``underarm_hard``, ``overarm`` or ``handover``.
-        mount_a, mount_b: the mount poses of hands A and B (§3.3).
-        base_dof: whether each mount carries the six base joints and actuators (§4): 52
+        mount_a, mount_b: the mount poses of hands A and B (§C3.3).
+        base_dof: whether each mount carries the six base joints and actuators (§C4): 52
             actions, 133 observations; without (hand-over): 40 and 109.
-        floor_z: height of the invisible floor plane (§2).
-        object_pos: the object's position in the scene file, used by the settling reset (§8.1).
-        goal_box_1, goal_box_2: the goal sampling boxes (§7); the goal goes in the one whose
+        floor_z: height of the invisible floor plane (§C2).
+        object_pos: the object's position in the scene file, used by the settling reset (§C8.1).
+        goal_box_1, goal_box_2: the goal sampling boxes (§C7); the goal goes in the one whose
             centre is farther from the object.
-        settle: True for the §8.1 reset (zero joints, random object rotation, 0.4 s of
-            zero-action settling); False for the fixed overarm state of §8.2.
-        reward_scale: the factor c in the dense reward exp(-c * (m * d_pos + d_rot)) (§9).
-        dist_multiplier: the default m of that reward (§1).
+        settle: True for the §C8.1 reset (zero joints, random object rotation, 0.4 s of
+            zero-action settling); False for the fixed overarm state of §C8.2.
+        reward_scale: the factor c in the dense reward exp(-c * (m * d_pos + d_rot)) (§C9).
+        dist_multiplier: the default m of that reward (§C1).
     """
 
     name: str
@@ -162,7 +164,7 @@ SCENES: dict[str, SceneLayout] = {
             mount_b=MountPose((1.0, 0.0, 0.15), (0.0, 0.0, 3.14)),
             base_dof=True,
             floor_z=-1.0,
-            # The file's (1, 1.30, 0.45) is never used: every reset writes the §8.2 state.
+            # The file's (1, 1.30, 0.45) is never used: every reset writes the §C8.2 state.
             object_pos=(1.0, -0.2, 0.40267),
             goal_box_1=((0.90, 1.10), (-0.05, 0.05), (0.40, 0.50)),
             goal_box_2=((0.90, 1.10), (1.25, 1.35), (0.40, 0.50)),
@@ -202,7 +204,7 @@ def _euler_xyz_quat(rx: float, ry: float, rz: float) -> Quat:
 
 @dataclass(frozen=True)
 class ObjectKind:
-    """The manipulated object (§2.1); the goal marker has the same shape.
+    """The manipulated object (§C2.1); the goal marker has the same shape.
 
     Attributes:
         name: ``block``, ``egg`` or ``pen``.
@@ -210,9 +212,9 @@ class ObjectKind:
         size: the geom's size parameters (half-extents / semi-axes / radius and half-length).
         density: kg/m^3 (the masses follow: block 0.0709 kg, egg 0.1508 kg, pen 0.0424 kg).
         quat: orientation in the scene files, the start orientation of the settling reset.
-        randomise_rotation: whether the settling reset applies a random rotation offset (§8.1:
+        randomise_rotation: whether the settling reset applies a random rotation offset (§C8.1:
             block and egg yes, pen no).
-        overarm_quat: the object's orientation in the fixed overarm start state (§8.2). The
+        overarm_quat: the object's orientation in the fixed overarm start state (§C8.2). The
             original stores the pen's as an unnormalised (1, 1, 1, 1); we store the unit
             quaternion it denotes (see docs/environments.md).
     """
@@ -238,7 +240,7 @@ OBJECTS: dict[str, ObjectKind] = {
     )
 }  # fmt: skip
 
-#: The fixed overarm start state (§8.2), per hand, in observation order: the six base joints
+#: The fixed overarm start state (§C8.2), per hand, in observation order: the six base joints
 #: (Tx, Ty, Tz, Rx, Ry, Rz), then :data:`HAND_JOINTS`. Hand A is open and upright; hand B is
 #: tipped back 0.438 rad with its fingers curled round the object. Both sag 0.098 m.
 OVERARM_QPOS: dict[str, tuple[float, ...]] = {
@@ -267,7 +269,7 @@ OVERARM_QPOS: dict[str, tuple[float, ...]] = {
 class TaskId:
     """One registered task: a scene, an object and a reward type.
 
-    ``name`` is the original's registered id (exact spelling, §1), e.g. ``BlockCatchOverarm-v0``,
+    ``name`` is the original's registered id (exact spelling, §C1), e.g. ``BlockCatchOverarm-v0``,
     ``PenCatchUnderarmHardSparse-v0``, ``EggHandOver-v0``.
     """
 

@@ -1,13 +1,18 @@
 """``lle-service sweep``: a sweep file as one Ray Tune experiment.
 
 Modules: ``specs`` (grid points -> trial specs and resources), ``trainable`` (one Tune
-trial), ``mlflow_status`` (driver-side MLflow bookkeeping), ``storage`` (the sweep record,
+trial), ``search`` (a ``search`` block's Tune domains and search algorithm: Tune's seeded
+random draws, or Optuna's TPE per grid group), ``schedulers`` (ASHA, the median rule),
+``mlflow_status`` (driver-side MLflow bookkeeping), ``storage`` (the sweep record,
 the stop request and where Tune keeps its state), ``stop`` (checkpoint the running trials on
-a stop signal), ``driver`` (``run_sweep``); the command line is in ``orchestration.commands``.
+a stop signal), ``progress`` (the trial table the console shows), ``driver``
+(``run_sweep``); the command line is in ``orchestration.commands``.
 
 One Tune trial per grid point (``tune.grid_search`` over the expanded, validated
-experiments), each trial one MLflow run in the MLflow experiment named after the sweep,
-tagged ``sweep_id``, ``trial_id``, ``env``, ``method``, ``seed`` (and ``protocol``).
+experiments) and sampled configuration (a ``search`` block: ``num_samples`` of them, each at
+every grid point), each trial one MLflow run in the MLflow experiment named after the sweep,
+tagged ``sweep_id``, ``trial_id``, ``env``, ``method``, ``seed`` (and ``protocol``; a sampled
+trial also ``sampled.<path>`` and ``search.*``).
 
 Fault tolerance
     Each trial runs the training loop of ``lle_service.orchestration.training`` inside a function

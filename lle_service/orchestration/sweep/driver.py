@@ -45,6 +45,8 @@ class SweepResult:
     experiment_path: str
     tracking_uri: str
     trials: list[dict[str, Any]]
+    #: The MLflow UI page of the sweep's experiment on its runs table (None: untracked).
+    mlflow_ui: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -57,6 +59,21 @@ def _absolute_tracking_uri(uri: str) -> str:
     if uri.startswith(prefix) and not uri.startswith(prefix + "/"):
         return prefix + str((Path.cwd() / uri[len(prefix):]).resolve())
     return uri
+
+
+def _check_method_code(sweep: Sweep) -> None:
+    """Import the loss (and fusion) code of the sweep's methods that name any, once per
+    method, so an installed method whose code is missing or broken is one line here
+    (ConfigError) instead of a failing trial on every retry."""
+    from lle_service.config import get_method
+
+    first = {e.method: e for e in sweep.expand()}
+    with_code = [e for m, e in first.items() if get_method(m).loss]
+    if with_code:
+        from lle_service.builder import check_method_code
+
+        for experiment in with_code:
+            check_method_code(experiment)
 
 
 def run_sweep(
@@ -84,7 +101,8 @@ def run_sweep(
         # It names a folder under the storage root: no separators, no climbing out.
         raise ConfigError([f"--sweep-id {sweep_id[:100]!r}: letters, digits and _ . = - only"])
     specs = trial_specs(sweep)  # validated (ConfigError) before Ray or MLflow start
-    digest = specs_digest(specs)
+    _check_method_code(sweep)
+    digest = specs_digest(specs, sweep)
     root = storage_root(storage)
     base_tracking = sweep.base.get("tracking") or {}
 
@@ -97,7 +115,8 @@ def run_sweep(
         if record["digest"] != digest:
             raise ConfigError([
                 f"--resume: the sweep file's trials differ from those of sweep {sweep_id} "
-                "(the grid or base changed); resume with the file it started from, or "
+                "(the grid, base, search or scheduler changed); resume with the file it "
+                "started from, or "
                 "start a new sweep without --resume"])
         uri = open_tracking(tracking_uri or record["tracking_uri"], None)
     else:
@@ -112,6 +131,12 @@ def run_sweep(
     # ours (StopSignals) decides, and tells Tune through its SIGUSR1 handler.
     os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
     os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] = "1"  # see tune_callbacks
+    # A searcher's or scheduler's metric is in a trial's result only when it was just
+    # evaluated (trainable._tune_result); Tune's strict check wants it in every result.
+    os.environ["TUNE_DISABLE_STRICT_METRIC_CHECKING"] = "1"
+    # Tune's default output engine ignores RunConfig.progress_reporter; the legacy one
+    # prints ours (sweep.progress: the trial table, and no per-trial boxes).
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"
     with StopSignals() as stop:
         init_ray(ray_address)
         stop.install()  # Ray's start may have replaced the handlers
@@ -124,39 +149,57 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
     from mlflow.tracking import MlflowClient
     from ray import tune
 
+    from lle_service.orchestration.sweep.progress import trial_table_reporter
+    from lle_service.orchestration.sweep.search import (
+        reported_metrics,
+        search_meta,
+        tune_search,
+    )
     from lle_service.orchestration.sweep.stop import stop_callback
     from lle_service.orchestration.training import report_stale_runs
-    from lle_service.tracking import client_uri, ensure_experiment, redact_uri
+    from lle_service.tracking import client_uri, ensure_experiment, redact_uri, runs_table_url
 
     tracked = any(s["experiment"]["tracking"]["enabled"] for s in specs)
+    mlflow_ui = None
     if tracked:  # created here, so a local store's artifacts land in *this* cwd
-        ensure_experiment(MlflowClient(tracking_uri=client_uri(uri)), sweep.name,
-                          description=sweep_description(sweep, len(specs)))
+        experiment_id = ensure_experiment(MlflowClient(tracking_uri=client_uri(uri)),
+                                          sweep.name,
+                                          description=sweep_description(sweep,
+                                                                        sweep.num_trials))
         report_stale_runs(uri, sweep.name, say)
+        mlflow_ui = runs_table_url(uri, experiment_id)
     if not resume:
         write_sweep_record(root, sweep_id, {
             "sweep_id": sweep_id, "name": sweep.name, "digest": digest,
-            "tracking_uri": uri, "num_trials": len(specs),
+            "tracking_uri": uri, "num_trials": sweep.num_trials,
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     else:
         clear_stop_request(root, sweep_id)  # the one that interrupted the previous driver
     experiment_path = f"{root.rstrip('/')}/{sweep_id}"
-    say(f"sweep {sweep_id}: {len(specs)} trial(s), MLflow experiment '{sweep.name}' at "
+    say(f"sweep {sweep_id}: {sweep.num_trials} trial(s), MLflow experiment '{sweep.name}' at "
         f"{redact_uri(uri)}, Tune experiment {experiment_path}")
 
-    callback = status_callback(uri, sweep.name, sweep_id)
+    callback = status_callback(uri, sweep.name, sweep_id,
+                               scheduler=sweep.scheduler.type if sweep.scheduler else None)
     stopper = stop_callback(stop, root, sweep_id)
+    reporter = trial_table_reporter()
     axes = sweep_axes(sweep)
     # The sweep's metadata reaches the trials through tune.with_parameters (the object
-    # store), not the param space: Tune's per-trial config box and params.json then hold the
-    # grid point alone (issue 11: readable boxes), and a resumed sweep rebuilds the same
+    # store), not the param space: each trial's params.json then holds the grid point
+    # alone (readable), and a resumed sweep rebuilds the same
     # metadata from its record and file.
     meta = {
         "sweep_id": sweep_id, "name": sweep.name, "tracking_uri": uri,
         "storage_root": root,  # where a trial looks for the driver's stop request
         "base": json.dumps(sweep.base), "axes": [path for path, _ in axes],
+        "method_options": sweep.method_options,
         "checkpoint_every": sweep.checkpoint.every_iterations,
         "store_buffer": sweep.checkpoint.store_buffer,
+        # Sampled paths and how they were drawn (run tags), and the metrics the
+        # searcher and the scheduler read from the trials' results.
+        "search": search_meta(sweep),
+        "scheduler": {"type": sweep.scheduler.type} if sweep.scheduler else None,
+        "metrics": reported_metrics(sweep),
     }
     trainable = tune.with_resources(
         tune.with_parameters(sweep_trainable, sweep=meta),
@@ -170,16 +213,19 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
             experiment_path, trainable=trainable, resume_unfinished=True,
             resume_errored=True, restart_errored=False,
         )
-        _restore_callbacks(tuner, tune_callbacks(callback, stopper))
+        _restore_callbacks(tuner, tune_callbacks(callback, stopper), reporter)
     else:
         # A grid_search per axis: Tune's product of them is exactly the expanded grid
-        # (specs), and its progress table gets one column per axis.
-        param_space = {path: tune.grid_search(values) for path, values in axes}
+        # (specs); a search adds its domains (random) or makes every config (optuna).
+        setup = tune_search(sweep, axes)
         tuner = tune.Tuner(
             trainable,
-            param_space=param_space,
+            param_space=setup.param_space,
             tune_config=tune.TuneConfig(
-                max_concurrent_trials=sweep.max_concurrent_trials,
+                max_concurrent_trials=setup.max_concurrent_trials,
+                search_alg=setup.search_alg,
+                scheduler=setup.scheduler,
+                num_samples=setup.num_samples,
                 trial_name_creator=functools.partial(trial_name, sweep=meta),
                 trial_dirname_creator=functools.partial(trial_dirname, sweep=meta),
             ),
@@ -190,7 +236,8 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
                 checkpoint_config=tune.CheckpointConfig(
                     num_to_keep=sweep.checkpoint.num_to_keep),
                 callbacks=tune_callbacks(callback, stopper),
-                verbose=1,  # the status table; no per-trial config/result dumps
+                progress_reporter=reporter,
+                verbose=1,  # the legacy engine's status reports only: our table
             ),
         )
     grid = tuner.fit()
@@ -213,9 +260,10 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
             "train_return": _finite(metrics.get("episode_reward_mean")),
             "eval_return": _finite(metrics.get("eval_return")),
             "error": _error_line(result.error) if result.error else None,
+            "early_stopped": trial_id in callback.early_stopped,
         })
     return SweepResult(sweep_id=sweep_id, experiment_path=experiment_path,
-                       tracking_uri=redact_uri(uri), trials=trials)
+                       tracking_uri=redact_uri(uri), trials=trials, mlflow_ui=mlflow_ui)
 
 
 def _error_line(error: BaseException) -> str:
@@ -256,6 +304,11 @@ def _finite(value: Any) -> float | None:
 def sweep_description(sweep: Sweep, num_trials: int) -> str:
     """The MLflow experiment description of a sweep: what it varies, over which base."""
     axes = ", ".join(f"{path} ({len(values)})" for path, values in sweep_axes(sweep)) or "none"
+    if sweep.search:
+        axes += (f"; {sweep.search.num_samples} {sweep.search.algorithm} sample(s) of "
+                 f"{', '.join(sweep.search.space)} (tags sampled.<path>, search.config_id)")
+    if sweep.scheduler:
+        axes += f"; early stopping: {sweep.scheduler.type}"
     env = sweep.base.get("env")
     env = env.get("name") if isinstance(env, dict) else env
     return (f"lle-service sweep '{sweep.name}': {num_trials} trial(s), one run each, tagged "
@@ -275,11 +328,13 @@ def tune_callbacks(*ours: Any) -> list[Any]:
     return [*ours, JsonLoggerCallback(), CSVLoggerCallback()]
 
 
-def _restore_callbacks(tuner: Any, callbacks: list[Any]) -> None:
+def _restore_callbacks(tuner: Any, callbacks: list[Any], reporter: Any) -> None:
     """``Tuner.restore`` keeps the saved RunConfig, whose callbacks are not restored
-    (they are dropped on save); put ours back."""
+    (they are dropped on save); put ours back, and our progress reporter (the restored
+    RunConfig holds the saving driver's, or none: a sweep started before there was one)."""
     internal = getattr(tuner, "_local_tuner", None)
     run_config = getattr(internal, "_run_config", None) if internal else None
     if run_config is None:
         raise RuntimeError("cannot re-attach sweep callbacks to the restored Tuner")
     run_config.callbacks = list(callbacks)
+    run_config.progress_reporter = reporter

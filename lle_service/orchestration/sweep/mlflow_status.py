@@ -1,4 +1,11 @@
-"""Driver-side MLflow bookkeeping of a sweep (FAILED, retries, KILLED), as a Tune callback."""
+"""Driver-side MLflow bookkeeping of a sweep (FAILED, retries, KILLED, early stopped), as a
+Tune callback.
+
+How a sweep's run ends: FINISHED (trained to its stop.env_steps or time budget); FAILED (no
+retries left; tag ``error``); KILLED with ``lle_service.stopped_by = SIGINT|SIGTERM`` (the
+sweep was interrupted: ``--resume`` continues it); KILLED with ``lle_service.end_reason =
+early_stopped`` (its scheduler stopped it: ``lle_service.early_stopped_by`` names the
+scheduler, ``lle_service.stopped_at_env_steps`` where; a resume never continues it)."""
 
 from __future__ import annotations
 
@@ -9,6 +16,9 @@ from typing import Any, Callable
 logger = logging.getLogger(__name__)
 
 _RUNNING_STATUSES = ("RUNNING", "SCHEDULED")
+#: The tag and value of a run its scheduler stopped.
+END_REASON_TAG = "lle_service.end_reason"
+EARLY_STOPPED = "early_stopped"
 
 
 def _last_error_line(trial: Any) -> str | None:
@@ -30,24 +40,29 @@ def _client(uri: str) -> Any:
     return MlflowClient(tracking_uri=client_uri(uri))
 
 
-def status_callback(tracking_uri: str, experiment: str, sweep_id: str) -> Any:
+def status_callback(tracking_uri: str, experiment: str, sweep_id: str,
+                    scheduler: str | None = None) -> Any:
     """A ``tune.Callback`` doing ``_MlflowStatus``'s bookkeeping (built here so that
-    importing this module does not import Ray Tune)."""
+    importing this module does not import Ray Tune); ``scheduler``: the sweep's early
+    stopping (asha, median) or None."""
     from ray.tune import Callback
 
     klass = type("MlflowStatusCallback", (_MlflowStatus, Callback), {})
-    return klass(tracking_uri, experiment, sweep_id)
+    return klass(tracking_uri, experiment, sweep_id, scheduler)
 
 
 class _MlflowStatus:
     """Driver-side MLflow bookkeeping Tune knows and a trial cannot: a trial failing with
     no retries left (FAILED), retries (tag), and an interrupted sweep (KILLED)."""
 
-    def __init__(self, tracking_uri: str, experiment: str, sweep_id: str):
+    def __init__(self, tracking_uri: str, experiment: str, sweep_id: str,
+                 scheduler: str | None = None):
         self.tracking_uri = tracking_uri
         self.experiment = experiment
         self.sweep_id = sweep_id
+        self.scheduler = scheduler
         self.statuses: dict[str, str] = {}
+        self.early_stopped: set[str] = set()
 
     def _runs(self, trial: Any) -> list[Any]:
         client = _client(self.tracking_uri)
@@ -85,12 +100,29 @@ class _MlflowStatus:
         self._safely("error", fail)
 
     def on_trial_complete(self, iteration, trials, trial, **info):
+        last = trial.last_result or {}
+        # A trial only ends before its budget when Tune stopped it: its scheduler. (A
+        # sweep's interrupt ends the Tune run instead; its trials never complete.)
+        early = self.scheduler is not None and last.get("done_training") is False
+        steps = last.get("timesteps_total")
+
         def finish():
             client = _client(self.tracking_uri)
             for run in self._runs(trial):
-                if run.info.status in _RUNNING_STATUSES:
+                if early:
+                    client.set_tag(run.info.run_id, END_REASON_TAG, EARLY_STOPPED)
+                    client.set_tag(run.info.run_id, "lle_service.early_stopped_by",
+                                   self.scheduler)
+                    client.set_tag(run.info.run_id, "lle_service.stopped_at_env_steps",
+                                   str(steps))
+                    client.set_terminated(run.info.run_id, status="KILLED")
+                elif run.info.status in _RUNNING_STATUSES:
+                    if steps is not None and "final_env_steps" not in run.data.tags:
+                        client.set_tag(run.info.run_id, "final_env_steps", str(steps))
                     client.set_terminated(run.info.run_id, status="FINISHED")
         self.statuses[trial.trial_id] = "TERMINATED"
+        if early:
+            self.early_stopped.add(trial.trial_id)
         self._safely("complete", finish)
 
     def on_experiment_end(self, trials, **info):

@@ -1,7 +1,7 @@
 """Grid points -> Tune trial specs: labels, experiments, placement-group resources.
 
 The experiments come from the sweep's own expansion (validated once, when the file was
-loaded; issue 12), and the driver's Tune callbacks (trial names, folders, placement
+loaded), and the driver's Tune callbacks (trial names, folders, placement
 groups) look them up instead of validating each grid point again; only a trial's own
 process, which gets its grid point as JSON, validates it (once)."""
 
@@ -23,15 +23,20 @@ from lle_service.config import (
 logger = logging.getLogger(__name__)
 
 
+def _short(value: Any) -> str:
+    # Sampled floats have 17 digits; four tell trials apart in names and tables.
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
 def point_label(experiment: Experiment, point: dict[str, Any]) -> str:
     """The run name ``env-method-s<seed>`` plus ``path=value`` of the hyperparameter axes
-    (and of each override of a ``variants`` value)."""
+    and sampled paths (and of each override of a ``variants`` value)."""
     label = experiment.run_name
     for path, value in point.items():
         if path in ("env", "method", "seed"):
             continue
         items = value.items() if path == VARIANTS_AXIS else [(path, value)]
-        label += "".join(f"-{p}={v}" for p, v in items)
+        label += "".join(f"-{p}={_short(v)}" for p, v in items)
     return label
 
 
@@ -45,11 +50,14 @@ def _tracked(name: str, experiment: Experiment, point: dict[str, Any]
     return label, experiment.model_copy(update={"tracking": tracking})
 
 
-def point_experiment(name: str, base: dict[str, Any], point: dict[str, Any]
+def point_experiment(name: str, base: dict[str, Any], point: dict[str, Any],
+                     method_options: dict[str, dict[str, Any]] | None = None
                      ) -> tuple[str, Experiment]:
-    """The experiment of one grid point (``point``: axis -> value) and its label; it is
-    tracked in the MLflow experiment ``name`` (the sweep's), named by the label."""
-    return _tracked(name, Experiment.model_validate(apply_grid_point(base, point)), point)
+    """The experiment of one grid point (``point``: axis -> value; ``method_options``: the
+    sweep's per method) and its label; it is tracked in the MLflow experiment ``name`` (the
+    sweep's), named by the label."""
+    data = apply_grid_point(base, point, method_options)
+    return _tracked(name, Experiment.model_validate(data), point)
 
 
 #: This process's validated trials: key of (sweep name, base JSON, grid point) -> (label,
@@ -74,20 +82,59 @@ def trial_specs(sweep: Sweep) -> list[dict[str, Any]]:
     return specs
 
 
-def specs_digest(specs: list[dict[str, Any]]) -> str:
-    return hashlib.sha256(json.dumps(specs, sort_keys=True).encode()).hexdigest()[:16]
+def specs_digest(specs: list[dict[str, Any]], sweep: Sweep | None = None) -> str:
+    """What ``--resume`` compares: the grid's trials and, where set, the search and
+    scheduler blocks (a resumed sweep draws and stops the way it started)."""
+    data: Any = specs
+    if sweep is not None and (sweep.search or sweep.scheduler):
+        data = {"specs": specs, "search": sweep.search and sweep.search.model_dump(mode="json"),
+                "scheduler": sweep.scheduler and sweep.scheduler.model_dump(mode="json")}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def sampled_values(config: dict[str, Any], sweep: dict[str, Any]) -> dict[str, Any]:
+    """A trial's sampled values ``{path: value}`` (empty for a grid-only sweep)."""
+    return {path: config[path] for path in (sweep.get("search") or {}).get("space", {})}
+
+
+def config_id(values: dict[str, Any]) -> str:
+    """A short id of a sampled configuration: the seeds (and other grid points) of one
+    configuration share it."""
+    return hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def search_tags(config: dict[str, Any], sweep: dict[str, Any]) -> dict[str, str]:
+    """The MLflow tags of a sampled trial: each sampled value (``sampled.<path>``, JSON),
+    the configuration's id, the distributions and the searcher; and the scheduler. Empty
+    for a grid-only sweep without a scheduler."""
+    tags: dict[str, str] = {}
+    search = sweep.get("search")
+    if search:
+        values = sampled_values(config, sweep)
+        tags.update({f"sampled.{path}": json.dumps(value) for path, value in values.items()})
+        tags.update({"search.algorithm": search["algorithm"], "search.metric": search["metric"],
+                     "search.mode": search["mode"], "search.config_id": config_id(values),
+                     "search.space": json.dumps(search["space"], sort_keys=True)})
+    if sweep.get("scheduler"):
+        tags["search.scheduler"] = sweep["scheduler"]["type"]
+    return tags
 
 
 def trial_experiment(config: dict[str, Any], sweep: dict[str, Any]) -> tuple[str, Experiment]:
     """A Tune trial's experiment and label: its config is the grid point (one key per axis,
-    so Tune's progress table has a column per axis and its per-trial config box stays two
-    readable rows); ``sweep`` is the sweep's metadata (name, base as JSON, axes), passed to
+    so its params.json stays a few readable lines); ``sweep`` is the sweep's metadata (name, base as JSON, axes), passed to
     the trials with ``tune.with_parameters`` rather than in the config."""
     point = {path: config[path] for path in sweep["axes"]}
-    known = _VALIDATED.get(_trial_key(sweep["name"], sweep["base"], point))
-    if known is not None:  # the driver: validated when the sweep was loaded
+    point.update(sampled_values(config, sweep))
+    key = _trial_key(sweep["name"], sweep["base"], point)
+    known = _VALIDATED.get(key)
+    if known is not None:  # the driver: validated when the sweep was loaded (or drawn)
         return known
-    return point_experiment(sweep["name"], json.loads(sweep["base"]), point)
+    found = point_experiment(sweep["name"], json.loads(sweep["base"]), point,
+                             sweep.get("method_options"))
+    if sweep.get("search"):  # Tune names, places and files a drawn trial: validate it once
+        _VALIDATED[key] = found
+    return found
 
 
 def trial_resources(cpus: float, gpus: float,

@@ -1,5 +1,4 @@
-"""An interrupted sweep checkpoints its running trials before Tune stops them (issue 12,
-part 5).
+"""An interrupted sweep checkpoints its running trials before Tune stops them.
 
 Tune's own interrupt saves the experiment state and kills the trial actors: a trial loses
 everything since its last periodic checkpoint. Here the driver's first SIGINT/SIGTERM

@@ -12,7 +12,7 @@ from typing import Any
 from lle_service.config import (
     Experiment,
 )
-from lle_service.orchestration.sweep.specs import trial_experiment
+from lle_service.orchestration.sweep.specs import search_tags, trial_experiment
 
 logger = logging.getLogger(__name__)
 
@@ -21,9 +21,10 @@ TRIAL_STATE_FILE = "trial_state.json"
 
 
 def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Experiment,
-               run_id: str | None):
+               run_id: str | None, extra_tags: dict[str, str] | None = None):
     """The trial's MLflow run: the one its checkpoint names, else one already tagged with
-    this trial (a retry before the first checkpoint), else a new one."""
+    this trial (a retry before the first checkpoint), else a new one (tagged also with
+    ``extra_tags``: a sampled trial's values)."""
     from mlflow.tracking import MlflowClient
 
     from lle_service.orchestration.training import run_params, run_tags
@@ -48,7 +49,8 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
         experiment=experiment.tracking.experiment,
         run_name=experiment.run_name,
         params=run_params(experiment),
-        tags={**run_tags(experiment, tracking_uri), "sweep_id": sweep_id, "trial_id": trial_id},
+        tags={**run_tags(experiment, tracking_uri), "sweep_id": sweep_id, "trial_id": trial_id,
+              **(extra_tags or {})},
         resolved_yaml=experiment.resolved_yaml(),
         role="trial",
         **queue,
@@ -60,7 +62,7 @@ _MAX_TAG_VALUE = 8000
 
 
 def node_tags(previous_nodes: str | None) -> dict[str, str]:
-    """Where this attempt of a trial runs (issue 14): the Ray node id and IP, the host
+    """Where this attempt of a trial runs: the Ray node id and IP, the host
     name, and ``ray.node_history``, the node ids of every attempt so far in order (a trial
     restored on another node appends that node)."""
     import socket
@@ -75,7 +77,7 @@ def node_tags(previous_nodes: str | None) -> dict[str, str]:
 
 
 class Overhead:
-    """Seconds a trial spends outside training (issue 14; benchmarks/orchestration.py):
+    """Seconds a trial spends outside training (benchmarks/orchestration.py):
     building the algorithm (env runners, module, learner, restore), setting up its MLflow
     run, reporting to Tune, writing checkpoints; next to the seconds inside the training
     loop. Reported with every Tune result under ``overhead/``."""
@@ -94,10 +96,15 @@ class Overhead:
                 **{f"overhead/{k}_s": round(v, 4) for k, v in self.seconds.items()}}
 
 
-def _tune_result(row: dict[str, float], loop: Any, run_id: str | None) -> dict[str, Any]:
-    """What Tune shows and stores per iteration: a summary (MLflow has every metric). The
-    keys are the progress table's columns: Tune shows ``episode_reward_mean`` as 'reward'
-    and ``timesteps_total`` as 'ts', then the first numeric keys."""
+def _tune_result(row: dict[str, float], loop: Any, run_id: str | None,
+                 metrics: tuple[str, ...] = ()) -> dict[str, Any]:
+    """What Tune stores per iteration (each trial's result.json and progress.csv): a summary
+    (MLflow has every metric) plus the bookkeeping the driver and benchmarks read (the run
+    id, ``overhead/``). The console's trial table shows four of the keys
+    (``sweep.progress.COLUMNS``); NaN there (no evaluation yet) is a blank. Each of
+    ``metrics`` (what the sweep's searcher and scheduler compare) is added under its MLflow
+    name where ``row`` holds it: an evaluation metric only on the row of an evaluation, so a
+    scheduler compares the evaluation at its rung, never one carried over."""
     nan = float("nan")
     result: dict[str, Any] = {
         "episode_reward_mean": row.get("train/episode_return_mean", nan),
@@ -110,6 +117,9 @@ def _tune_result(row: dict[str, float], loop: Any, run_id: str | None) -> dict[s
     }
     if run_id:
         result["mlflow_run_id"] = run_id
+    for key in metrics:
+        if key in row:
+            result[key] = row[key]
     return result
 
 
@@ -190,7 +200,7 @@ def sweep_trainable(config: dict[str, Any], sweep: dict[str, Any]) -> None:
         t0 = time.perf_counter()
         if experiment.tracking.enabled:
             tracker = _trial_run(meta["tracking_uri"], meta["sweep_id"], trial_id,
-                                 experiment, run_id)
+                                 experiment, run_id, search_tags(config, meta))
             run_id = tracker.run_id
             previous = tracker.client.get_run(run_id).data.tags.get("ray.node_history")
             tracker.set_tags({"tune.trial_name": tune.get_context().get_trial_name(),
@@ -206,10 +216,17 @@ def sweep_trainable(config: dict[str, Any], sweep: dict[str, Any]) -> None:
             should_stop=(lambda: stop_requested(root, meta["sweep_id"])) if root else (
                 lambda: False))
         every = int(meta["checkpoint_every"])
+        metrics = tuple(meta.get("metrics") or ())
+        # With a scheduler, Tune may stop this trial at any result it reports: the rows
+        # up to it are sent first, and the driver, not the trial, ends the run.
+        scheduled = bool(meta.get("scheduler"))
 
-        def report(row: dict[str, float], with_checkpoint: bool) -> None:
+        def report(row: dict[str, float], with_checkpoint: bool, fresh: bool = True) -> None:
             t0 = time.perf_counter()
-            result = {**_tune_result(row, loop, run_id), **overhead.result()}
+            result = {**_tune_result(row, loop, run_id, metrics if fresh else ()),
+                      **overhead.result()}
+            if scheduled and tracker:
+                tracker.flush()
             if not with_checkpoint:
                 tune.report(result)
                 overhead.add("report", t0)
@@ -239,18 +256,23 @@ def sweep_trainable(config: dict[str, Any], sweep: dict[str, Any]) -> None:
             # The driver was interrupted (sweep.stop): checkpoint where we are, then wait
             # to be stopped; returning would make Tune count the trial as finished.
             report({"env_steps": loop.state.steps, "updates": loop.state.updates,
-                    "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True)
+                    "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True,
+                   fresh=False)
             _wait_to_be_stopped()
         if rows == 0:  # restored from the final checkpoint: nothing left to train
             report({"env_steps": loop.state.steps, "updates": loop.state.updates,
                     "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True)
         if tracker:
             tracker.set_tags({"final_env_steps": loop.state.steps})
-            tracker.set_status("FINISHED")
+            if scheduled:  # the driver marks it FINISHED (or early stopped: KILLED)
+                tracker.flush()
+            else:
+                tracker.set_status("FINISHED")
     except BaseException as err:
         # Not FAILED yet: Tune may retry the trial from its checkpoint. The driver marks
-        # the run FAILED once the trial has no retries left (_MlflowStatus).
-        if tracker and not isinstance(err, TrackingUnavailable):
+        # the run FAILED once the trial has no retries left (_MlflowStatus). SystemExit is
+        # Tune stopping the trial (its scheduler): no error.
+        if tracker and not isinstance(err, (TrackingUnavailable, SystemExit)):
             try:
                 tracker.set_tags({"tune.last_error": describe_error(err)})
             except Exception:  # noqa: BLE001 - the original error matters more

@@ -1,5 +1,6 @@
-"""Test-only environments, loaded into every process of a test sweep through
-``LLE_SERVICE_ENV_PLUGINS=lle_test_envs`` (with this folder on PYTHONPATH).
+"""Test-only environments: an installed env plugin (this folder is the ``lle-test-envs``
+project; ``make test`` installs it editable into the test venv), so every process of a test
+sweep, on every node, finds them through the ``lle_service.envs`` entry point ``ENV_SPECS``.
 
 ``FlakyPendulum-v1``: Pendulum-v1 that raises on purpose when an env instance reaches
 ``fail_at_step`` steps, as long as the marker file records fewer than ``fail_times``
@@ -7,7 +8,7 @@ failures (one line each, written before raising): with ``fail_times: 1`` the ret
 (a new process, restored from its checkpoint) runs through; with a large one it fails
 every attempt.
 
-``ProbePendulum-v1``: Pendulum-v1 with hooks for the cluster fault tests (issue 14):
+``ProbePendulum-v1``: Pendulum-v1 with hooks for the cluster fault tests:
 ``step_sleep_s`` paces a trial in wall time without using CPU; ``pid_file`` gets one line
 ``<pid> <node ip>`` per env built (so a test finds, and can SIGKILL, the trial's process);
 ``kill_in_checkpoint`` SIGKILLs the trial's process halfway through uploading its
@@ -24,7 +25,7 @@ from pathlib import Path
 import gymnasium as gym
 from pydantic import BaseModel, ConfigDict, Field
 
-from lle_service.envs import EnvSpec, register_env_spec
+from lle_service.envs import EnvSpec
 from lle_service.envs.gymnasium_envs import make_gymnasium_env
 
 
@@ -65,15 +66,12 @@ def _make(options: FlakyOptions, horizon, seed):
     return FlakyWrapper(env, options)
 
 
-try:
-    register_env_spec(EnvSpec(
-        name="FlakyPendulum-v1", family="gymnasium", options_model=FlakyOptions,
-        default_horizon=None,
-        description="Test only: Pendulum-v1 that fails once at fail_at_step.",
-        factory=_make,
-    ))
-except ValueError:  # imported twice in one process
-    pass
+FLAKY = EnvSpec(
+    name="FlakyPendulum-v1", family="gymnasium", options_model=FlakyOptions,
+    default_horizon=None,
+    description="Test only: Pendulum-v1 that fails once at fail_at_step.",
+    factory=_make,
+)
 
 
 class ProbeOptions(BaseModel):
@@ -146,12 +144,59 @@ def _make_probe(options: ProbeOptions, horizon, seed):
     return ProbeWrapper(make_gymnasium_env("Pendulum-v1", None, horizon, seed), options)
 
 
-try:
-    register_env_spec(EnvSpec(
-        name="ProbePendulum-v1", family="gymnasium", options_model=ProbeOptions,
-        default_horizon=None,
-        description="Test only: Pendulum-v1 with pacing, pid and checkpoint-kill hooks.",
-        factory=_make_probe,
-    ))
-except ValueError:  # imported twice in one process
-    pass
+PROBE = EnvSpec(
+    name="ProbePendulum-v1", family="gymnasium", options_model=ProbeOptions,
+    default_horizon=None,
+    description="Test only: Pendulum-v1 with pacing, pid and checkpoint-kill hooks.",
+    factory=_make_probe,
+)
+
+#: The entry point (pyproject.toml): lle-service registers these when a name is not built in.
+ENV_SPECS = (FLAKY, PROBE)
+
+
+class TupleObservationEnv(gym.Env):
+    """A Gymnasium env whose observation cannot be flattened (a Tuple space), for the
+    validation of ``gymnasium:lle_test_envs:LleTest/TupleObservation-v0``: importing this
+    module registers it (gymnasium's ``module:id`` form)."""
+
+    observation_space = gym.spaces.Tuple((gym.spaces.Discrete(3), gym.spaces.Box(-1, 1, (2,))))
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+class SlowBuildEnv(gym.Env):
+    """Takes ``build_s`` seconds to build: validation's one build must be cut off in time."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,))
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+    def __init__(self, build_s: float = 600.0):
+        import time
+
+        time.sleep(build_s)
+
+
+class AddressSpaceHogEnv(SlowBuildEnv):
+    """Reserves 12 GiB of address space when built (np.empty: no page is touched, so without
+    the validation build's address-space limit it would just succeed)."""
+
+    def __init__(self):
+        import numpy as np
+
+        self._reserved = np.empty(12 << 30, dtype=np.uint8)
+
+
+# Importing this module registers these (gymnasium's `module:id` form,
+# gymnasium:lle_test_envs:LleTest/...-v0).
+for _id, _cls in (("LleTest/TupleObservation-v0", "TupleObservationEnv"),
+                  ("LleTest/SlowBuild-v0", "SlowBuildEnv"),
+                  ("LleTest/AddressSpaceHog-v0", "AddressSpaceHogEnv")):
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point=f"{__name__}:{_cls}", max_episode_steps=10)
