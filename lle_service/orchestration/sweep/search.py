@@ -135,6 +135,10 @@ class GroupedSearch(Searcher):
             pickle.dump(self.__dict__, f)
 
     def restore(self, checkpoint_path: str) -> None:
+        # The file lies in the sweep's own Tune storage, which `--resume` already trusts:
+        # Tune unpickles its experiment state and every searcher's (OptunaSearch pickles its
+        # studies) from the same folder. Storage others can write is outside the threat
+        # model (docs/security.md); a user's files are never read here.
         with open(checkpoint_path, "rb") as f:
             self.__dict__.update(pickle.load(f))
 
