@@ -11,10 +11,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from ray.rllib.env.env_context import EnvContext
 from ray.tune.registry import register_env
 
 from lle_service.config import ConfigError, Experiment
 from lle_service.config.methods import BUILTIN_FUSIONS, get_method, method_package
+from lle_service.config.schema import MAX_PROCESSES
 from lle_service.envs import make_env
 from lle_service.plugins import BUILTIN_PACKAGE
 from rllib_models.aux_losses import import_object, load_loss_class
@@ -52,10 +54,37 @@ logging.getLogger("ray._common.deprecation").addFilter(
     _DropMessages("RLModule(config=[RLModuleConfig object])"))
 
 
+def env_constructor_seed(seed: int | None, worker_index: int, vector_index: int) -> int | None:
+    """The constructor seed of one training env: the run's seed, offset per env runner by
+    ``MAX_PROCESSES`` (the most envs one runner may hold, so no two envs of a run share a
+    seed) and per sub-env by its vector index; None for an unseeded run."""
+    if seed is None:
+        return None
+    return seed + worker_index * MAX_PROCESSES + vector_index
+
+
 def rllib_env_creator(env_config: dict[str, Any]):
-    """Build one env of the registry inside an env runner (RLlib passes an EnvContext)."""
+    """Build one env of the registry inside an env runner (RLlib passes an EnvContext).
+
+    The env gets a constructor seed (``env_constructor_seed``), not only RLlib's reset seeds:
+    some envs draw randomness once, when their model is built (robosuite's object sizes,
+    e.g. Lift's cube, with hard_reset off), and no reset(seed=...) redraws it, so built
+    unseeded two trainings of one seed trained on differently sized cubes. Gymnasium envs
+    behave as before: RLlib's first reset passes its own seed, which takes precedence over
+    the constructor's, and the sub-envs' own spaces, which it seeds, are never sampled
+    (warm-up actions come from the vector env's space, ``_on_environment_created``)."""
+    worker_index = getattr(env_config, "worker_index", 0) or 0
+    # RLlib 2.60's env runner hands the one EnvContext it made for this vector env (always
+    # vector_index 0) to each of its sub-env builds, in order: counting the builds on that
+    # object numbers the sub-envs. A fresh context (a rebuilt env runner's) counts from 0.
+    vector_index = getattr(env_config, "vector_index", 0) or 0
+    if isinstance(env_config, EnvContext):
+        built = getattr(env_config, "_lle_envs_built", 0)
+        env_config._lle_envs_built = built + 1
+        vector_index += built
     return make_env(
-        env_config["name"], env_config.get("options") or {}, horizon=env_config.get("horizon")
+        env_config["name"], env_config.get("options") or {}, horizon=env_config.get("horizon"),
+        seed=env_constructor_seed(env_config.get("seed"), worker_index, vector_index),
     )
 
 
@@ -199,6 +228,9 @@ def build_algorithm_config(experiment: Experiment) -> BackboneSACConfig:
                 "name": experiment.env.name,
                 "options": dict(experiment.env.options),
                 "horizon": protocol.horizon,
+                # The run's seed, from which each env's constructor seed is derived
+                # (rllib_env_creator).
+                "seed": experiment.seed,
             },
             # The policy acts in [-1, 1]; RLlib's connector rescales to the env's bounds.
             normalize_actions=True,

@@ -27,10 +27,18 @@ def rollout(
     module: Any, experiment: Experiment, episodes: int, *, seed: int,
     env_name: str | None = None, record_attention: bool = False,
 ) -> Rollout:
-    """Run the deterministic policy tanh(mean) for ``episodes`` episodes on a fresh env."""
+    """Run the deterministic policy tanh(mean) for ``episodes`` episodes on a fresh env.
+
+    A pure function of (module, experiment, episodes, seed, env_name): the env is built with
+    ``seed`` as its constructor seed and episode ``e`` is reset with ``seed + e``, so two
+    processes give bit-identical returns and observations."""
+    # The constructor seed, not only the reset seeds: some envs draw randomness once, when
+    # their model is built (robosuite's object sizes, e.g. Lift's cube, with hard_reset off),
+    # and no later reset(seed=...) redraws it. Built unseeded, every process rolled out on a
+    # differently sized cube.
     env = make_env(env_name or experiment.env.name,
                    experiment.env.options if env_name in (None, experiment.env.name) else {},
-                   horizon=experiment.protocol.horizon)
+                   horizon=experiment.protocol.horizon, seed=seed)
     low, high = env.action_space.low, env.action_space.high
     all_obs, all_attn, returns, successes = [], [] if record_attention else None, [], []
     try:

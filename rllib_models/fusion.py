@@ -46,22 +46,42 @@ class SelfAttentionFusion(nn.Module):
         self.token_out = nn.Linear(embed_dim, token_size)
 
     def _qkv(self, f_cat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """q / sqrt(e), k, v [B, T, e] each, as three projections of the tokens.
+
+        Two things here only change how the layer is evaluated, not what it computes
+        (outputs and gradients agree with the textbook form to float rounding,
+        ``tests/test_sac_lle.py``): the 1/sqrt(e) scale is applied to q's weights (e x e)
+        instead of to the [B, T, T] scores, and q, k, v come from three matmuls on slices of
+        the one ``qkv`` weight instead of one matmul chunked into three, whose backward
+        would concatenate the three [B, T, e] gradients again. In the CPU profile the
+        division and the concatenation were a fifth of the layer's forward + backward time;
+        measured end to end the layer's forward + backward got about 5 % faster
+        (docs/throughput.md, "Where SAC-LLE's update time goes").
+        """
         tokens = f_cat.view(f_cat.shape[0], self.num_tokens, self.token_size)
         x = self.token_in(tokens) + self.position  # [B, T, e]
-        q, k, v = self.qkv(x).chunk(3, dim=-1)
+        e = self.embed_dim
+        weight, bias = self.qkv.weight, self.qkv.bias  # [3e, e], [3e]: rows q, k, v
+        scale = 1.0 / math.sqrt(e)
+        q = F.linear(x, weight[:e] * scale, bias[:e] * scale)
+        k = F.linear(x, weight[e:2 * e], bias[e:2 * e])
+        v = F.linear(x, weight[2 * e:], bias[2 * e:])
         return q, k, v
 
     def forward(self, f_cat: torch.Tensor) -> torch.Tensor:
         """f_cat [B, 2d] -> f [B, 2d]."""
         q, k, v = self._qkv(f_cat)
-        if q.is_cuda:  # the fused kernels want [B, heads, T, e]
-            y = F.scaled_dot_product_attention(q[:, None], k[:, None], v[:, None])[:, 0]
+        if q.is_cuda:  # the fused kernels want [B, heads, T, e]; q is already scaled
+            y = F.scaled_dot_product_attention(q[:, None], k[:, None], v[:, None],
+                                               scale=1.0)[:, 0]
         else:
             y = self._weights(q, k) @ v  # [B, T, e]
         return f_cat + self.token_out(y).reshape(f_cat.shape[0], -1)
 
-    def _weights(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        return torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.embed_dim), dim=-1)
+    @staticmethod
+    def _weights(q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """softmax(q k^T) [B, T, T] for the scaled q of ``_qkv``."""
+        return torch.softmax(q @ k.transpose(-1, -2), dim=-1)
 
     def attention_weights(self, f_cat: torch.Tensor) -> torch.Tensor:
         """softmax(Q K^T / sqrt(e)) [B, T, T]; each row sums to one."""

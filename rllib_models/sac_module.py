@@ -55,6 +55,15 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _q_of_actions(q: nn.Sequential, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """q([features, actions]) [B, 1] with the first layer split into its feature and action
+    columns (the same function as ``q(torch.cat([features, actions], -1))``)."""
+    first, width = q[0], features.shape[-1]
+    hidden = (torch.nn.functional.linear(features, first.weight[:, :width])
+              + torch.nn.functional.linear(actions, first.weight[:, width:], first.bias))
+    return q[1:](hidden)
+
+
 class SquashedGaussian(TorchSquashedGaussian):
     """RLlib's tanh-Gaussian over [-1, 1], with a correct deterministic action.
 
@@ -161,6 +170,18 @@ class SACBackboneRLModule(TorchRLModule, InferenceOnlyAPI, TargetNetworkAPI, QNe
         """Twin Q [B] each on [f(s), a]."""
         x = torch.cat([features, actions], dim=-1)
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+    def q_values_of_actions(
+        self, features: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Twin Q [B] each, as ``q_values``, for the actor loss: detached features [B, F],
+        actions [B, A] that carry the policy's gradient. The first layer's feature and
+        action parts are two matmuls, so its backward computes the gradient of the actions
+        only ([B, 256] x [256, A]) and not also the [B, F] gradient of the features, which
+        nothing reads (the concatenated input's backward would: 2 x B x 256 x F
+        multiply-adds per actor step, the most for SAC-LLE's F = 2d)."""
+        return (_q_of_actions(self.q1, features, actions).squeeze(-1),
+                _q_of_actions(self.q2, features, actions).squeeze(-1))
 
     def target_q_min(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """min_k Q'_k(f'(s), a) [B] through the target encoder and critics."""

@@ -166,7 +166,7 @@ def actor_objective(
     (pure; the caller freezes the Q heads so gradients reach the actor only)."""
     mean, log_std = module.policy(features)
     pi_actions, logp = squashed_gaussian_sample(mean, log_std)
-    q1_pi, q2_pi = module.q_values(features, pi_actions)
+    q1_pi, q2_pi = module.q_values_of_actions(features, pi_actions)
     return actor_loss(logp, torch.min(q1_pi, q2_pi), alpha), logp
 
 

@@ -280,6 +280,22 @@ PENDULUM_BACKBONE = {"feature_dim": 32, "encoder_hidden": [64], "actor_hidden": 
                      "critic_hidden": [64, 64]}
 
 
+def tiny_sweep_base(*, learning_starts: int, eval_every: int, log_every: int) -> dict:
+    """The base of a sweep whose trials only need to run, not to learn: SAC on Pendulum-v1
+    for 400 env steps with tiny nets (16 features, one 32-unit layer each). The warm-up, the
+    evaluation interval (0: only at the end) and the logging interval are each caller's:
+    what its assertions read. A new dict each call: callers extend it."""
+    return {
+        "env": "Pendulum-v1", "method": "sac",
+        "protocol": {"preset": "default", "learning_starts": learning_starts, "batch_size": 32},
+        "sac": {"feature_dim": 16, "encoder_hidden": [32], "actor_hidden": [32],
+                "critic_hidden": [32], "buffer_size": 5000},
+        "stop": {"env_steps": 400},
+        "eval": {"interval_env_steps": eval_every, "episodes": 1},
+        "tracking": {"log_every_env_steps": log_every},
+    }
+
+
 @pytest.fixture()
 def in_tmp_cwd(tmp_path, monkeypatch) -> Path:
     """Run in an empty working directory (checkpoints, default SQLite db land there)."""

@@ -668,6 +668,29 @@ def test_specs_pickle():
 # ---------------------------------------------------------------- Ray env runners
 
 
+def test_training_envs_get_distinct_deterministic_constructor_seeds(monkeypatch):
+    """The env creator gives every env of a run its own constructor seed, the same in every
+    run of that seed: per env runner (worker index) and per sub-env (the order RLlib builds
+    a vector env's sub-envs in, all from one EnvContext); no seed in the config: unseeded."""
+    from ray.rllib.env.env_context import EnvContext
+
+    import lle_service.builder as builder
+
+    seeds = []
+    monkeypatch.setattr(builder, "make_env", lambda *args, seed, **kwargs: seeds.append(seed))
+    config = {"name": "Pendulum-v1", "options": {}, "horizon": 5, "seed": 3}
+    for worker in (0, 2, 2):  # a rebuilt runner's fresh context numbers its envs from 0 again
+        context = EnvContext(config, worker_index=worker)
+        for _sub_env in range(3):
+            builder.rllib_env_creator(context)
+    stride = builder.MAX_PROCESSES
+    assert seeds == [3, 4, 5] + [3 + 2 * stride + i for i in range(3)] * 2
+    seeds.clear()
+    builder.rllib_env_creator(EnvContext({**config, "seed": None}, worker_index=1))
+    builder.rllib_env_creator({"name": "Pendulum-v1", "options": {}, "horizon": 5})
+    assert seeds == [None, None]
+
+
 @pytest.mark.integration
 def test_robosuite_env_steps_inside_a_ray_env_runner_process(ray_local):
     """A robosuite task samples in a remote RLlib env runner (another process), headless; its

@@ -14,6 +14,7 @@ import pytest
 import yaml
 from mlflow.tracking import MlflowClient
 
+from conftest import tiny_sweep_base
 from lle_service.orchestration.jobs import (
     find_auth_token,
     pinned_requirements,
@@ -25,15 +26,7 @@ from lle_service.orchestration.jobs import (
 
 REPO = Path(__file__).resolve().parents[1]
 
-TINY_BASE = {
-    "env": "Pendulum-v1", "method": "sac",
-    "protocol": {"preset": "default", "learning_starts": 200, "batch_size": 32},
-    "sac": {"feature_dim": 16, "encoder_hidden": [32], "actor_hidden": [32],
-            "critic_hidden": [32], "buffer_size": 5000},
-    "stop": {"env_steps": 400},
-    "eval": {"interval_env_steps": 0, "episodes": 1},
-    "tracking": {"log_every_env_steps": 200},
-}
+TINY_BASE = tiny_sweep_base(learning_starts=200, eval_every=0, log_every=200)
 
 
 def client_env(tmp_path: Path, token: str | None) -> dict[str, str]:

@@ -220,27 +220,28 @@ def test_submit_hands_plugins_to_the_job_runtime_env(tmp_path):
 
 # ---- broken plugins, installed for real ---------------------------------------------------
 
+def pyproject(package: str, methods: dict[str, str]) -> str:
+    """The pyproject.toml of a one-package distribution (its name: the package's, with
+    dashes) that registers ``methods`` (name -> "module:ATTRIBUTE") as method plugins."""
+    entry_points = "".join(f'{name} = "{target}"\n' for name, target in methods.items())
+    return (f'[build-system]\nrequires = ["setuptools>=77"]\n'
+            f'build-backend = "setuptools.build_meta"\n'
+            f'[project]\nname = "{package.replace("_", "-")}"\nversion = "0.0.1"\n'
+            f'[project.entry-points."lle_service.methods"]\n{entry_points}'
+            f'[tool.setuptools]\npackages = ["{package}"]\n')
+
+
 BROKEN = {
     "lle_broken_methods": {
-        "pyproject.toml": """
-            [build-system]
-            requires = ["setuptools>=77"]
-            build-backend = "setuptools.build_meta"
-            [project]
-            name = "lle-broken-methods"
-            version = "0.0.1"
-            [project.entry-points."lle_service.methods"]
-            broken_import = "lle_broken_methods.needs_missing:SPEC"
-            wrong_type = "lle_broken_methods:NOT_A_SPEC"
-            sac_spr = "lle_broken_methods:GOOD"
-            dup_method = "lle_broken_methods:GOOD"
-            nan_loss = "lle_broken_methods:NAN"
-            vector_loss = "lle_broken_methods:VECTOR"
-            missing_loss = "lle_broken_methods:MISSING"
-            own_fusion = "lle_broken_methods:OWN_FUSION"
-            [tool.setuptools]
-            packages = ["lle_broken_methods"]
-            """,
+        "pyproject.toml": pyproject("lle_broken_methods", {
+            "broken_import": "lle_broken_methods.needs_missing:SPEC",
+            "wrong_type": "lle_broken_methods:NOT_A_SPEC",
+            "sac_spr": "lle_broken_methods:GOOD",
+            "dup_method": "lle_broken_methods:GOOD",
+            "nan_loss": "lle_broken_methods:NAN",
+            "vector_loss": "lle_broken_methods:VECTOR",
+            "missing_loss": "lle_broken_methods:MISSING",
+            "own_fusion": "lle_broken_methods:OWN_FUSION"}),
         "lle_broken_methods/__init__.py": """
             from lle_service.config.methods import MethodSpec
             NOT_A_SPEC = {"description": "a dict"}
@@ -281,18 +282,7 @@ BROKEN = {
             """,
     },
     "lle_broken_dup": {
-        "pyproject.toml": """
-            [build-system]
-            requires = ["setuptools>=77"]
-            build-backend = "setuptools.build_meta"
-            [project]
-            name = "lle-broken-dup"
-            version = "0.0.1"
-            [project.entry-points."lle_service.methods"]
-            dup_method = "lle_broken_dup:SPEC"
-            [tool.setuptools]
-            packages = ["lle_broken_dup"]
-            """,
+        "pyproject.toml": pyproject("lle_broken_dup", {"dup_method": "lle_broken_dup:SPEC"}),
         "lle_broken_dup/__init__.py": """
             from lle_service.config.methods import MethodSpec
             SPEC = MethodSpec(description="the second package registering dup_method")

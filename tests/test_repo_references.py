@@ -3,8 +3,9 @@ write down exists, and nothing points outside it.
 
 Scanned: every ``.py``, ``.md``, ``.yaml`` and ``.yml`` file git knows (tracked, or untracked and
 not ignored: what the next commit holds), except the generated report folders under
-``docs/results/*/`` (written by ``lle-service report``, not by hand) and the vendored KubeRay
-CRDs under ``deploy/kuberay/crds/``. Checked in each:
+``docs/results/*/`` (written by ``lle-service report``, not by hand; the write-up beside each
+page, its ``README.md``, is written by hand and scanned) and the vendored KubeRay CRDs under
+``deploy/kuberay/crds/``. Checked in each:
 
 * **Repository paths**: a token that starts with one of the repository's top-level folders
   (``lle_service/``, ``tests/``, ``docs/`` ...: :data:`TOP_FOLDERS`) or is a top-level file name
@@ -35,8 +36,9 @@ REPO = Path(__file__).resolve().parents[1]
 SUFFIXES = (".py", ".md", ".yaml", ".yml")
 #: Tracked files that are not scanned, and why.
 EXCLUDED = (
-    # Output of `lle-service report` (figures, tables, the page): generated, not written by hand.
-    re.compile(r"^docs/results/[^/]+/"),
+    # Output of `lle-service report` (figures, tables, the page): generated, not written by hand;
+    # the result's write-up beside it (README.md) is.
+    re.compile(r"^docs/results/[^/]+/(?!README\.md$)"),
     # KubeRay's own CRDs, vendored unchanged.
     re.compile(r"^deploy/kuberay/crds/"),
 )

@@ -23,6 +23,7 @@ from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
 from lle_service.cli import main
+from lle_service.report import sections
 
 pytestmark = pytest.mark.integration
 
@@ -37,14 +38,21 @@ VERSIONS = {"torch": "2.13.0+cpu", "ray": "2.60.0", "mlflow": "3.18.0", "robosui
             "mujoco": "3.9.0", "gymnasium": "1.2.2", "numpy": "1.26.4"}
 #: eval return = SCALE[env] * (step / SLOPE[method] + OFFSET[method][seed]).
 SCALE = {"EnvA": 1.0, "EnvB": 10.0, "EnvC": 3.0}
-SLOPE = {"sac_lle": 200.0, "sac": 250.0, "concat": 300.0}
+SLOPE = {"sac_lle": 200.0, "sac": 250.0, "concat": 300.0, "sac_recon": 220.0}
 OFFSETS = {"sac_lle": {0: -3.0, 1: 0.0, 2: 1.0, 3: 2.0, 4: 12.0},
            "sac": {0: -15.0, 1: -2.0, 2: 0.0, 3: 3.0, 4: 14.0},
-           "concat": {0: 20.0, 1: -20.0}}
+           "concat": {0: 20.0, 1: -20.0},
+           "sac_recon": {0: -30.0, 1: -18.0, 2: 1.0, 3: 5.0, 4: 6.0}}
 METHOD_ENVS = {"sac_lle": ("EnvA", "EnvB", "EnvC"), "sac": ("EnvA", "EnvB", "EnvC"),
-               "concat": ("EnvA",)}
+               "concat": ("EnvA",), "sac_recon": ("EnvA", "EnvB")}
+#: Included runs: 5 seeds x 3 envs (sac_lle, sac), 2 x 1 (concat), 5 x 2 (sac_recon).
+INCLUDED = 42
 #: Fixed references of the test table (EnvC has none: raw scores only).
 REFERENCES = {"EnvA": (-10.0, 90.0), "EnvB": (0.0, 2000.0)}
+#: The upper references' kinds and sources: one of each kind, so the page's text is checked
+#: for both (the kind changes the wording, never the arithmetic).
+UPPER_KINDS = {"EnvA": ("maximum", "test reference"),
+               "EnvB": ("published", "published: a test agent's score, 1M steps")}
 HORIZON = 100
 EVAL_STEPS = [2000, 4000, 6000, 8000, 10_000]
 EXTRA_EVAL = ("sac", 2, 5000)  # one run also evaluated at step 5,000
@@ -127,7 +135,8 @@ def reference_table(path: Path, references: dict[str, tuple[float, float]]) -> P
                 "random": {"return_mean": lo, "return_std": 1.0, "returns": [lo],
                            "success_rate": None, "episodes": 1, "seed": 0,
                            "episode_length": HORIZON},
-                "upper": {"value": hi, "source": "test reference"}, "measured": {}}
+                "upper": {"value": hi, "kind": UPPER_KINDS[env][0],
+                          "source": UPPER_KINDS[env][1]}, "measured": {}}
                for env, (lo, hi) in references.items()]
     path.write_text(json.dumps({"format": 1, "entries": entries}))
     return path
@@ -331,8 +340,17 @@ def test_final_scores_are_normalised_by_the_fixed_references(synthetic):
     assert float(references["EnvA"]["random_return"]) == -10.0
     assert float(references["EnvB"]["upper_reference"]) == 2000.0
     assert "no reference entry" in references["EnvC"]["note"]
-    page = (synthetic["out"] / "index.html").read_text()
+    # The text says what each upper reference is: a maximum return, or a published score
+    # with its source.
+    assert [references[env]["upper_kind"] for env in ("EnvA", "EnvB")] == ["maximum",
+                                                                           "published"]
+    assert "above 1 beats the published score" in references["EnvB"]["note"]
+    page = html.unescape((synthetic["out"] / "index.html").read_text())
     assert "Not normalised, aggregated only within the env (raw scores): EnvC." in page
+    assert ("Here 1 is EnvA: the env's maximum return; EnvB: a published score of a competent "
+            "SAC, 2000 (a test agent's score, 1M steps).") in page
+    assert ("Normalised: 0 is the random policy, 1 the upper reference (EnvA: the env's "
+            "maximum return; EnvB: a published score") in page  # the summary's
 
 
 def test_per_env_iqm_median_mean_and_cis_match_an_independent_bootstrap(synthetic):
@@ -358,7 +376,7 @@ def test_per_env_iqm_median_mean_and_cis_match_an_independent_bootstrap(syntheti
 
 def test_aggregates_across_referenced_envs_match_an_independent_computation(synthetic):
     rows = {r["variant"]: r for r in read_csv(synthetic["out"] / "tables" / "aggregates.csv")}
-    assert set(rows) == {"sac_lle", "sac", "concat"}
+    assert set(rows) == {"sac_lle", "sac", "concat", "sac_recon"}
     for method in ("sac_lle", "sac"):
         row = rows[method]
         assert row["env_names"] == "EnvA EnvB"  # EnvC has no references: not aggregated
@@ -421,7 +439,7 @@ def test_iqm_sample_efficiency_curves(synthetic):
 def test_probability_of_improvement_matches_pair_counts_and_warns_below_five(synthetic):
     rows = {(r["x"], r["y"]): r
             for r in read_csv(synthetic["out"] / "tables" / "probability_of_improvement.csv")}
-    assert set(rows) == {("sac_lle", "sac"), ("sac_lle", "concat")}
+    assert set(rows) == {("sac_lle", "sac"), ("sac_lle", "concat"), ("sac_lle", "sac_recon")}
     envs = METHOD_ENVS["sac"]
     x, y = raw_matrix("sac_lle", envs), raw_matrix("sac", envs)
     row = rows[("sac_lle", "sac")]
@@ -439,13 +457,155 @@ def test_probability_of_improvement_matches_pair_counts_and_warns_below_five(syn
     assert '<p class="warn">P(sac_lle &gt; concat)' in page
 
 
+def test_per_env_normalised_iqm_and_mean_match_a_bootstrap_of_the_normalised_scores(synthetic):
+    rows = {(r["env"], r["variant"]): r
+            for r in read_csv(synthetic["out"] / "tables" / "final_scores_per_env.csv")}
+    for env in ("EnvA", "EnvB"):  # different references: each env its own
+        for method in ("sac_lle", "sac", "sac_recon"):
+            row, column = rows[(env, method)], norm_matrix(method, (env,))
+            assert float(row["normalized_iqm"]) == pytest.approx(trimmed_mean(column), rel=1e-9)
+            assert float(row["normalized_mean"]) == pytest.approx(column.mean(), rel=1e-9)
+            for name, stat in (("normalized_iqm", trimmed_mean),
+                               ("normalized_mean", lambda m: m.mean(axis=(-2, -1)))):
+                assert_ci_close((float(row[f"{name}_ci_low"]), float(row[f"{name}_ci_high"])),
+                                bootstrap_ci(column, stat))
+    assert all(rows[("EnvC", m)]["normalized_iqm"] == "" for m in ("sac_lle", "sac"))
+
+
+def test_probability_of_improvement_per_env(synthetic):
+    rows = {(r["env"], r["x"], r["y"]): r for r in
+            read_csv(synthetic["out"] / "tables" / "probability_of_improvement_per_env.csv")}
+    # concat shares one env with sac_lle: its across-env row is that env's, not repeated.
+    assert set(rows) == ({(env, "sac_lle", "sac") for env in ("EnvA", "EnvB", "EnvC")}
+                         | {(env, "sac_lle", "sac_recon") for env in ("EnvA", "EnvB")})
+    for (env, x, y), row in rows.items():
+        mx, my = raw_matrix(x, (env,)), raw_matrix(y, (env,))
+        assert float(row["probability_of_improvement"]) == pytest.approx(float(improvement(mx, my)))
+        assert_ci_close((float(row["ci_low"]), float(row["ci_high"])), improvement_ci(mx, my))
+    # sac_lle's (47, 50, 51, 52, 62) vs sac_recon's (15.5, 27.5, 46.5, 50.5, 51.5) x SCALE:
+    # 3 + 3 + 4 + 5 + 5 = 20 of 25 pairs.
+    assert float(rows[("EnvB", "sac_lle", "sac_recon")]["probability_of_improvement"]) == (
+        pytest.approx(0.8))
+
+
+LEVEL_FRACTIONS = (0.5, 0.8)
+
+
+def steps_to_level(method: str, env: str,
+                   fraction: float) -> tuple[float, dict[int, tuple[int, bool]]]:
+    """The level (normalised) and per seed (first evaluated step at or above it, censored),
+    from the formulas of this file: the level is fraction x sac's final IQM."""
+    level = fraction * trimmed_mean(norm_matrix("sac", (env,)))
+    out = {}
+    for seed in OFFSETS[method]:
+        hits = [s for s in eval_steps(method, seed) if normalised(method, env, seed, s) >= level]
+        out[seed] = (hits[0], False) if hits else (BUDGET, True)
+    return level, out
+
+
+def test_env_steps_to_a_fraction_of_sacs_final_level(synthetic):
+    out = synthetic["out"] / "tables"
+    rows = {(r["env"], float(r["fraction"]), r["variant"]): r
+            for r in read_csv(out / "steps_to_level_per_env.csv")}
+    assert {env for env, _, _ in rows} == {"EnvA", "EnvB"}  # EnvC: no references, no level
+    assert {f for _, f, _ in rows} == set(LEVEL_FRACTIONS)  # the default fractions
+    by_seed: dict[tuple[float, str], dict[tuple[str, int], tuple[int, bool]]] = {}
+    for method, envs in METHOD_ENVS.items():
+        for env in (e for e in envs if e in REFERENCES):
+            lo, hi = REFERENCES[env]
+            for fraction in LEVEL_FRACTIONS:
+                level, runs = steps_to_level(method, env, fraction)
+                row = rows[(env, fraction, method)]
+                assert float(row["level_normalized"]) == pytest.approx(level, rel=1e-9)
+                assert float(row["level_raw"]) == pytest.approx(lo + level * (hi - lo))
+                censored = sum(c for _, c in runs.values())
+                assert (int(row["reached"]), int(row["censored"])) == (len(runs) - censored,
+                                                                       censored)
+                steps = np.array([[runs[s][0]] for s in sorted(runs)], dtype=float)
+                assert float(row["iqm_steps"]) == pytest.approx(trimmed_mean(steps))
+                if len(runs) >= 5:
+                    assert_ci_close((float(row["iqm_steps_ci_low"]),
+                                     float(row["iqm_steps_ci_high"])),
+                                    bootstrap_ci(steps, trimmed_mean))
+                by_seed.setdefault((fraction, method), {}).update(
+                    {(env, s): v for s, v in runs.items()})
+    # sac's seed 0 on EnvA ends at 25 < 0.8 x its IQM (raw level 30.3): censored, and one
+    # of five is in the trimmed quarter, so the IQM is exact.
+    censored = rows[("EnvA", 0.8, "sac")]
+    assert censored["censored"] == "1" and "IQM exact" in censored["censoring"]
+    # sac_recon's seeds 0 and 1 end below it: 2 of 5, more than the trimmed quarter.
+    assert rows[("EnvA", 0.8, "sac_recon")]["censored"] == "2"
+    assert "lower bound" in rows[("EnvA", 0.8, "sac_recon")]["censoring"]
+    across = {(float(r["fraction"]), r["variant"]): r for r in read_csv(out / "steps_to_level.csv")}
+    for (fraction, method), runs in by_seed.items():
+        envs = sorted({env for env, _ in runs})
+        seeds = sorted(OFFSETS[method])
+        matrix = np.array([[runs[(env, s)][0] / BUDGET for env in envs] for s in seeds])
+        row = across[(fraction, method)]
+        assert row["env_names"] == " ".join(envs) and int(row["runs_per_env"]) == len(seeds)
+        assert int(row["censored"]) == sum(runs[(env, s)][1] for env in envs for s in seeds)
+        assert float(row["iqm_budget_fraction"]) == pytest.approx(trimmed_mean(matrix))
+        if len(seeds) >= 5:
+            assert_ci_close((float(row["iqm_budget_fraction_ci_low"]),
+                             float(row["iqm_budget_fraction_ci_high"])),
+                            bootstrap_ci(matrix, trimmed_mean))
+    assert len(read_csv(out / "steps_to_level_runs.csv")) == len(LEVEL_FRACTIONS) * sum(
+        len(OFFSETS[m]) * len([e for e in envs if e in REFERENCES])
+        for m, envs in METHOD_ENVS.items())
+    assert_figure(synthetic["out"] / "figures" / "steps_to_level.png")
+
+
+def test_power_gives_the_smallest_difference_the_design_detects(synthetic):
+    import scipy.stats
+
+    rows = {(r["scope"], r["x"], r["y"]): r
+            for r in read_csv(synthetic["out"] / "tables" / "power.csv")}
+    aggregate = {r["variant"]: r for r in read_csv(synthetic["out"] / "tables" / "aggregates.csv")}
+    z = scipy.stats.norm.ppf(0.975)
+    for y in ("sac", "sac_recon"):
+        x, yy = norm_matrix("sac_lle", ("EnvA", "EnvB")), norm_matrix(y, ("EnvA", "EnvB"))
+        row = rows[("across envs", "sac_lle", y)]
+        assert row["scale"] == "normalised" and row["env_names"] == "EnvA EnvB"
+        # The difference of the across-env means: Welch-Satterthwaite, written here.
+        parts = [np.var(m[:, j], ddof=1) / 5 / 4 for m in (x, yy) for j in range(2)]
+        se = math.sqrt(sum(parts))
+        df = sum(parts) ** 2 / sum(p ** 2 / 4 for p in parts)
+        assert float(row["df_mean"]) == pytest.approx(df, rel=1e-9)
+        nc, t = float(row["mdd_mean"]) / se, scipy.stats.t.ppf(0.975, df)
+        power = scipy.stats.nct.sf(t, df, nc) + scipy.stats.nct.cdf(-t, df, nc)
+        assert power == pytest.approx(0.8, abs=1e-5)
+        assert float(row["observed_mean_difference"]) == pytest.approx(x.mean() - yy.mean())
+        # IQM: the standard errors read off the aggregates' CIs, a z-test.
+        se_iqm = math.hypot(*((float(aggregate[v]["iqm_ci_high"])
+                               - float(aggregate[v]["iqm_ci_low"])) / (2 * z)
+                              for v in ("sac_lle", y)))
+        assert float(row["mdd_iqm"]) == pytest.approx(
+            (z + scipy.stats.norm.ppf(0.8)) * se_iqm, rel=1e-4)
+        assert float(row["observed_iqm_difference"]) == pytest.approx(
+            trimmed_mean(x) - trimmed_mean(yy))
+        assert float(row["sd_x"]) == pytest.approx(
+            math.sqrt(np.mean([np.var(x[:, j], ddof=1) for j in range(2)])))
+    # Per env: EnvC has no references, so its row is on raw scores; Welch's test of scipy.
+    row = rows[("EnvC", "sac_lle", "sac")]
+    assert row["scale"] == "raw"
+    x, yy = raw_matrix("sac_lle", ("EnvC",))[:, 0], raw_matrix("sac", ("EnvC",))[:, 0]
+    welch = scipy.stats.ttest_ind(x, yy, equal_var=False)
+    assert float(row["df_mean"]) == pytest.approx(welch.df, rel=1e-9)
+    se = (x.mean() - yy.mean()) / welch.statistic
+    nc, t = float(row["mdd_mean"]) / se, scipy.stats.t.ppf(0.975, welch.df)
+    assert (scipy.stats.nct.sf(t, welch.df, nc)
+            + scipy.stats.nct.cdf(-t, welch.df, nc)) == pytest.approx(0.8, abs=1e-5)
+    assert rows[("EnvA", "sac_lle", "concat")]["small_n"] == "n=2 < 5: CI not meaningful"
+    assert ("across envs", "sac_lle", "concat") not in rows  # concat ran on EnvA only
+
+
 def test_failed_and_running_runs_are_listed_and_not_averaged(synthetic):
     rows = {r["run_id"]: r for r in read_csv(synthetic["out"] / "tables" / "runs.csv")}
     assert rows[synthetic["failed"]]["included"] == "no"
     assert rows[synthetic["failed"]]["reason"] == "status FAILED"
     assert rows[synthetic["running"]]["included"] == "no"
     assert rows[synthetic["running"]]["reason"] == "status RUNNING"
-    assert sum(r["included"] == "yes" for r in rows.values()) == 32
+    assert sum(r["included"] == "yes" for r in rows.values()) == INCLUDED
     page = (synthetic["out"] / "index.html").read_text()
     assert synthetic["failed"] in page and synthetic["running"] in page
     curves = read_csv(synthetic["out"] / "tables" / "curves.csv")
@@ -455,7 +615,7 @@ def test_failed_and_running_runs_are_listed_and_not_averaged(synthetic):
 def test_the_page_prints_the_provenance_of_the_aggregated_runs(synthetic):
     rows = read_csv(synthetic["out"] / "tables" / "provenance.csv")
     assert len(rows) == 1
-    assert rows[0]["commit"] == COMMIT and int(rows[0]["runs"]) == 32
+    assert rows[0]["commit"] == COMMIT and int(rows[0]["runs"]) == INCLUDED
     assert rows[0]["torch"] == VERSIONS["torch"] and rows[0]["mujoco"] == VERSIONS["mujoco"]
     page = (synthetic["out"] / "index.html").read_text()
     assert COMMIT in page and "MIXED PROVENANCE" not in page
@@ -483,12 +643,15 @@ def test_the_page_opens_with_the_answer(synthetic):
         return " ".join((f"{float(row[name]):.4g}", f"[{float(row[name + '_ci_low']):.4g},",
                          f"{float(row[name + '_ci_high']):.4g}]"))
 
+    def ci_or_dash(row: dict[str, str], name: str) -> str:
+        return ci(row, name) if row[name] else "-"  # EnvC: no references
+
     per_env = read_csv(out / "tables" / "final_scores_per_env.csv")
     assert len(per_env) == sum(len(envs) for envs in METHOD_ENVS.values())
     for row in per_env:  # the numbers the tests above check against independent ones
-        normalised_mean = f"{float(row['normalized_mean']):.4g}" if row["normalized_mean"] else "-"
         assert cells(row["env"], row["variant"], row["n"], f"{BUDGET:,}", ci(row, "iqm"),
-                     ci(row, "mean"), normalised_mean) in summary, row
+                     ci(row, "mean"), ci_or_dash(row, "normalized_iqm"),
+                     ci_or_dash(row, "normalized_mean")) in summary, row
     assert cells("EnvA", "sac_lle", "5", "10,000") + "<td>51 [" in summary  # IQM 51
     assert '<tr class="small-n">' + cells("EnvA", "concat", "2") in summary
     for row in read_csv(out / "tables" / "aggregates.csv"):
@@ -500,12 +663,24 @@ def test_the_page_opens_with_the_answer(synthetic):
         assert cells(f"P({row['x']} > {row['y']})", row["envs"],
                      f"{row['runs_x']} vs {row['runs_y']}", p, row["warning"]) in summary
     assert "<td>0.84 [" in summary  # P(sac_lle > sac), the pair count above
+    for row in read_csv(out / "tables" / "steps_to_level.csv"):
+        steps = " ".join((f"{float(row['iqm_budget_fraction']):.4g}",
+                          f"[{float(row['iqm_budget_fraction_ci_low']):.4g},",
+                          f"{float(row['iqm_budget_fraction_ci_high']):.4g}]"))
+        total = int(row["reached"]) + int(row["censored"])
+        assert cells(f"{float(row['fraction']):g} x sac final IQM", row["variant"],
+                     row["env_names"], row["runs_per_env"], f"{row['reached']} of {total}",
+                     steps, row["censoring"]) in summary, row
+    for row in read_csv(out / "tables" / "power.csv"):
+        sentence = html.escape(sections.power_sentence(row))
+        assert (sentence in summary) == (row["scope"] == "across envs"), row
     assert ('<p class="warn">Fewer than 5 runs: concat across envs, concat on EnvA.'
             in summary)
     figures = re.findall(r'<img src="([^"]+)"', summary)
     assert figures == [f"figures/curves_{env}_eval_episode_return_mean.png"
                        for env in ("EnvA", "EnvB", "EnvC")] + [
-        "figures/probability_of_improvement.png", "figures/aggregates.png"]
+        "figures/probability_of_improvement.png", "figures/aggregates.png",
+        "figures/steps_to_level.png"]
     contents = re.search(r'<nav class="contents">(.*?)</nav>', page).group(1)
     assert re.findall(r'href="#([^"]+)"', contents) == anchors[1:]
 
@@ -516,7 +691,7 @@ def test_every_figure_is_a_150_dpi_png_with_an_svg(synthetic):
         "curves_EnvA_eval_episode_return_mean.png", "curves_EnvC_eval_episode_return_mean.png",
         "curves_EnvA_eval_success_rate.png", "curves_EnvA_train_episode_return_mean.png",
         "ablations_EnvA.png", "aggregates.png", "performance_profiles.png",
-        "probability_of_improvement.png",
+        "probability_of_improvement.png", "steps_to_level.png",
     ]
     pngs = sorted((out / "figures").glob("*.png"))
     assert {p.name for p in pngs} >= set(expected)
@@ -558,7 +733,8 @@ def test_report_is_logged_as_a_report_run_in_its_own_experiment(synthetic):
 def test_compute_table_has_the_medians_and_the_hardware(synthetic):
     rows = read_csv(synthetic["out"] / "tables" / "compute.csv")
     by_key = {(r["env"], r["method"], r["gpu"]): r for r in rows}
-    assert len(rows) == 8  # (EnvA, EnvB, EnvC) x (sac_lle, sac) + concat on EnvA, + GPU run
+    # (EnvA, EnvB, EnvC) x (sac_lle, sac) + concat on EnvA + sac_recon on EnvA, EnvB, + GPU run
+    assert len(rows) == 10
 
     def run_medians(seed: int) -> tuple[float, float]:
         training = [throughput(seed, i) for i in range(1, len(train_steps(seed)))]
@@ -687,7 +863,7 @@ def test_report_from_checkpoints_draws_attention_and_local_reconstruction_error(
     from lle_service.config import Experiment
     from lle_service.orchestration.training import train
 
-    for method in ("sac", "sac_lle"):
+    for method in ("sac", "sac_lle", "sac_recon"):
         experiment = Experiment.model_validate({
             "env": "Pendulum-v1", "method": method, "seed": 0,
             "protocol": {"preset": "default", "learning_starts": 200, "batch_size": 32,
@@ -708,19 +884,37 @@ def test_report_from_checkpoints_draws_attention_and_local_reconstruction_error(
     assert_figure(histogram)
     svg = histogram.with_suffix(".svg").read_text()
     assert "log scale" in svg and "clipped tail" in svg
+    # every measured method is in the histogram (a legend entry each), sac_recon too
+    assert all(f"{method}: 1 run(s), 200 states" in svg
+               for method in ("sac", "sac_lle", "sac_recon"))
     for stage in ("early", "middle", "late", "stages"):
         assert (figures / "attention_Pendulum-v1" / f"attention_{stage}.png").stat().st_size > 10_000
     errors = read_csv(out / "tables" / "local_reconstruction_error.csv")
     per_method = {m: [float(r["error"]) for r in errors if r["method"] == m]
-                  for m in ("sac", "sac_lle")}
+                  for m in ("sac", "sac_lle", "sac_recon")}
     assert all(len(v) == 200 for v in per_method.values())  # one 200-step Pendulum episode
     assert all(math.isfinite(e) and e >= 0 for v in per_method.values() for e in v)
+    # The controls, on the same states: each run's trained median is the histogram's.
+    controls = {r["method"]: r
+                for r in read_csv(out / "tables" / "reconstruction_controls_runs.csv")}
+    assert set(controls) == {"sac", "sac_lle", "sac_recon"}
+    for method, row in controls.items():
+        assert (int(row["states"]), int(row["d"]), int(row["k"])) == (200, 8, 8)
+        values = {name: float(row[name]) for name in ("trained", "untrained", "shuffled")}
+        assert all(math.isfinite(v) and v >= 0 for v in values.values()), row
+        assert values["shuffled"] != values["trained"]
+        assert values["trained"] == pytest.approx(statistics.median(per_method[method]),
+                                                  rel=1e-6)
+    summary = {r["method"]: r for r in read_csv(out / "tables" / "reconstruction_controls.csv")}
+    assert float(summary["sac_recon"]["untrained_median"]) == pytest.approx(
+        float(controls["sac_recon"]["untrained"]))
     # Real runs: provenance from this checkout, Pendulum normalised by the shipped table.
     page = (out / "index.html").read_text()
     references = {r["env"]: r for r in read_csv(out / "tables" / "references.csv")}
     assert float(references["Pendulum-v1"]["upper_reference"]) == 0.0
     assert float(references["Pendulum-v1"]["random_return"]) < -900
     assert "provenance.csv" in page
+    assert "Local reconstruction error: untrained and shuffled controls" in page
     client = MlflowClient(tracking_uri=mlflow_server)
     exp_id = client.get_experiment_by_name("report-checkpoints-reports").experiment_id
     report_run = client.search_runs([exp_id], "tags.`lle_service.report` = '1'")[0]

@@ -161,7 +161,86 @@ def test_a_run_matches_a_reference_only_with_its_horizon_and_options(tmp_path):
     assert refs.find_reference([loaded], "Lift", horizon, sparse) is None
     assert entry.normalize(1.0) == 0.0 and entry.normalize(500.0) == 1.0
     assert refs.run_configuration({"protocol.horizon": "null"}, "Pendulum-v1")[0] == 200
-    assert refs.upper_reference("HalfCheetah-v5", {}, 1000).value is None
+
+
+#: The candidate Gymnasium tasks of the next comparison: (env, registered horizon, upper, kind).
+CANDIDATES = [("gymnasium:Reacher-v5", 50, -2.6, "published"),
+              ("gymnasium:Pusher-v5", 100, -22.45, "published"),
+              ("gymnasium:HalfCheetah-v5", 1000, 9634.89, "published"),
+              ("gymnasium:FetchReachDense-v4", 50, 0.0, "maximum"),
+              ("gymnasium:FetchPushDense-v4", 50, 0.0, "maximum")]
+
+
+def test_the_shipped_table_has_the_gymnasium_candidates_at_their_registered_horizon():
+    table = refs.load_table()
+    by_key = {(e.env, e.horizon): e for e in table}
+    for env, horizon, upper, kind in CANDIDATES:
+        assert refs.default_horizon(env) == horizon  # what a run with protocol.horizon null gets
+        entry = by_key[(env, horizon)]
+        assert entry.random.episodes == 10 and entry.random.seed == 0
+        assert entry.random.episode_length == horizon and entry.options == {}
+        assert (entry.upper.value, entry.upper.kind) == (upper, kind) and entry.usable
+        assert entry.random.return_mean < upper <= 0.0 or env.endswith("HalfCheetah-v5")
+        params = {"env.name": env, "protocol.horizon": "null"}
+        assert refs.find_reference(table, env, *refs.run_configuration(params, env)) is entry
+    for entry in table:  # every stored upper is what the code derives now
+        assert entry.upper == refs.upper_reference(entry.env, entry.options, entry.horizon)
+    reacher = by_key[("gymnasium:Reacher-v5", 50)]
+    fresh, _ = refs.measure_random_policy(reacher.env, None, None, episodes=10, seed=0)
+    assert fresh.returns == pytest.approx(reacher.random.returns, rel=1e-6)
+
+
+def test_published_upper_references_hold_only_where_they_were_reached():
+    cheetah = refs.upper_reference("HalfCheetah-v5", {}, 1000)  # the built-in is the same id
+    assert cheetah == refs.upper_reference("gymnasium:HalfCheetah-v5", {}, 1000)
+    assert cheetah.kind == "published" and "docs.cleanrl.dev" in cheetah.source
+    other_horizon = refs.upper_reference("gymnasium:HalfCheetah-v5", {}, 500)
+    assert other_horizon.value is None and other_horizon.kind == "none"
+    options = refs.upper_reference("gymnasium:FetchReachDense-v4", {"reward_type": "sparse"}, 50)
+    assert options.value is None  # make kwargs can change the reward
+    assert refs.upper_reference("gymnasium:Pendulum-v1", {}, 200).value == 0.0
+    assert refs.upper_reference("gymnasium:Hopper-v5", {}, 1000).value is None
+
+
+def test_normalisation_with_negative_references_increases_with_the_score():
+    random_mean, upper = -43.3, -2.6  # Reacher-like: both returns negative
+    entry = refs.ReferenceEntry(
+        env="gymnasium:Reacher-v5", horizon=50, options={},
+        random=refs.RandomScore(random_mean, 3.0, [random_mean], None, 1, 0, 50),
+        upper=refs.UpperReference(upper, "test", "published"))
+    scores = np.array([-60.0, -43.3, -20.0, -3.75, -2.6, -1.0])
+    want = (scores - (-43.3)) / ((-2.6) - (-43.3))  # the formula, written here
+    got = np.array([entry.normalize(float(x)) for x in scores])
+    assert got == pytest.approx(want)
+    assert np.all(np.diff(got) > 0) and got[1] == pytest.approx(0.0) and got[4] == 1.0
+    assert got[-1] > 1.0  # better than the published score
+    # An upper reference at or below the random policy's would reverse the order: not usable.
+    for bad in (random_mean, -50.0):
+        below = refs.ReferenceEntry(entry.env, 50, {}, entry.random,
+                                    refs.UpperReference(bad, "test", "published"))
+        assert not below.usable
+        with pytest.raises(AssertionError):
+            below.normalize(-10.0)
+
+
+def test_an_upper_reference_without_a_kind_loads_as_before(tmp_path):
+    old = {"env": "Pendulum-v1", "horizon": 200, "options": {},
+           "random": {"return_mean": -1200.0, "return_std": 300.0, "returns": [-1200.0],
+                      "success_rate": None, "episodes": 1, "seed": 0, "episode_length": 200},
+           "upper": {"value": 0.0, "source": "bound"}, "measured": {}}
+    none = {**old, "env": "X", "upper": {"value": None, "source": "none known"}}
+    path = tmp_path / "t.json"
+    path.write_text(json.dumps({"format": 1, "entries": [old, none]}))
+    bound, missing = refs.load_table(path)
+    assert bound.upper == refs.UpperReference(0.0, "bound", "maximum") and bound.usable
+    assert missing.upper.kind == "none" and not missing.usable
+    (again,) = refs.load_table(refs.save_table([bound], tmp_path / "u.json"))
+    assert again == bound and json.loads((tmp_path / "u.json").read_text())[
+        "entries"][0]["upper"]["kind"] == "maximum"
+    path.write_text(json.dumps({"format": 1, "entries": [
+        {**old, "upper": {"value": 1.0, "source": "x", "kind": "guess"}}]}))
+    with pytest.raises(ValueError, match="kind 'guess'"):
+        refs.load_table(path)
 
 
 def test_evaluation_curves_have_markers_and_no_band_below_five_runs():

@@ -70,20 +70,49 @@ def changed(before: dict[str, torch.Tensor], after: torch.nn.Module) -> set[str]
 # ---- fusion ----------------------------------------------------------------------------
 
 
+def textbook_attention_fusion(fusion: SelfAttentionFusion, f_cat: torch.Tensor
+                              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fusion and its maps written as docs/design.md §4 states them, from the module's
+    parameters: tokens -> W_in t + p -> [Q K V] = x W_qkv^T + b (one matmul, chunked) ->
+    softmax(Q K^T / sqrt(e)) V -> W_out -> residual. (f [B, 2d], maps [B, T, T])"""
+    b = f_cat.shape[0]
+    tokens = f_cat.reshape(b, fusion.num_tokens, fusion.token_size)
+    x = tokens @ fusion.token_in.weight.T + fusion.token_in.bias + fusion.position
+    q, k, v = (x @ fusion.qkv.weight.T + fusion.qkv.bias).chunk(3, dim=-1)
+    maps = torch.softmax(q @ k.transpose(-1, -2) / fusion.embed_dim ** 0.5, dim=-1)
+    out = (maps @ v) @ fusion.token_out.weight.T + fusion.token_out.bias
+    return f_cat + out.reshape(b, -1), maps
+
+
 @pytest.mark.parametrize("token_size", [1, 4])
-def test_attention_maps_have_the_right_shape_and_rows_sum_to_one(token_size):
+def test_attention_fusion_computes_the_textbook_layer_and_its_gradients(token_size):
+    torch.manual_seed(0)
     fusion = SelfAttentionFusion(16, token_size=token_size, embed_dim=8)
-    f_cat = torch.randn(5, 16)
+    with torch.no_grad():  # positions of the size training gives them, not the 0.02 init
+        fusion.position.normal_()
+    f_cat = torch.randn(5, 16, requires_grad=True)
     maps = fusion.attention_weights(f_cat)
     assert maps.shape == (5, 16 // token_size, 16 // token_size)
     torch.testing.assert_close(maps.sum(-1), torch.ones(5, 16 // token_size))
-    # The forward computes the attention the maps show, and what torch's SDPA computes.
-    q, k, v = fusion._qkv(f_cat)
-    explicit = f_cat + fusion.token_out(maps @ v).reshape(5, -1)
-    torch.testing.assert_close(fusion(f_cat), explicit, rtol=1e-5, atol=1e-5)
+    expected, expected_maps = textbook_attention_fusion(fusion, f_cat)
+    torch.testing.assert_close(maps, expected_maps, rtol=1e-5, atol=1e-6)
+    got = fusion(f_cat)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    # The layer's evaluation order (scale on q's weights, three projections) changes no
+    # gradient beyond float rounding: of the parameters and of the input.
+    weights = torch.randn(5, 16)
+    params = [*fusion.parameters(), f_cat]
+    got_grads = torch.autograd.grad((got * weights).sum(), params)
+    expected_grads = torch.autograd.grad((expected * weights).sum(), params)
+    for name, g, e in zip([*dict(fusion.named_parameters()), "f_cat"], got_grads, expected_grads):
+        torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-6, msg=name)
+    # And what torch's SDPA computes from the same unscaled projections.
+    b = f_cat.shape[0]
+    x = fusion.token_in(f_cat.reshape(b, -1, token_size)) + fusion.position
+    q, k, v = fusion.qkv(x).chunk(3, dim=-1)
     sdpa = f_cat + fusion.token_out(
-        torch.nn.functional.scaled_dot_product_attention(q, k, v)).reshape(5, -1)
-    torch.testing.assert_close(fusion(f_cat), sdpa, rtol=1e-5, atol=1e-5)
+        torch.nn.functional.scaled_dot_product_attention(q, k, v)).reshape(b, -1)
+    torch.testing.assert_close(got, sdpa, rtol=1e-5, atol=1e-5)
 
 
 def test_fusions_keep_the_width_and_do_what_they_say():

@@ -24,22 +24,16 @@ import yaml
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
+from conftest import tiny_sweep_base
 from lle_service.cli import main
 from lle_service.config import ConfigError, Sweep, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "tune_configs"
 
-#: A trial of a few hundred Pendulum steps with tiny nets (as in tests/test_sweep.py).
-TINY_BASE = {
-    "env": "Pendulum-v1", "method": "sac",
-    "protocol": {"preset": "default", "learning_starts": 100, "batch_size": 32},
-    "sac": {"feature_dim": 16, "encoder_hidden": [32], "actor_hidden": [32],
-            "critic_hidden": [32], "buffer_size": 5000},
-    "stop": {"env_steps": 400},
-    "eval": {"interval_env_steps": 200, "episodes": 1},
-    "tracking": {"log_every_env_steps": 100},
-}
+#: A trial of a few hundred Pendulum steps with tiny nets, evaluated every 200 env steps
+#: (ASHA's rung and the searchers read the evaluation return).
+TINY_BASE = tiny_sweep_base(learning_starts=100, eval_every=200, log_every=100)
 
 
 def sampled_sweep(**changes) -> dict:

@@ -138,26 +138,21 @@ def assert_one_clean_line(cmd: Command, command: str, signame: str, since: int) 
     return after[0]
 
 
-# SIGTERM has no case of its own: the third case stops the run with SIGTERM, through the
-# handler that SIGINT and SIGTERM share (lle_service/orchestration/signals.py), and proves
-# in the same run that an ignored SIGINT stays ignored. One `train` process fewer (~40 s).
-@pytest.mark.parametrize("first, then, code", [
-    (signal.SIGINT, None, 130),
-    (signal.SIGINT, signal.SIGTERM, 143),  # SIGINT ignored at start, then SIGTERM
-])
-def test_train_stops_cleanly_on_a_signal(tmp_path, first, then, code):
+def stop_train(cmd: Command, uri: str, first: int, then: int | None, code: int):
+    """Stop the training `train` ``cmd`` once it logged 300 env steps: ``first``, and (when
+    ``then`` is given: ``first`` was ignored) ``then`` after two more iterations. Checks the
+    clean stop: exit ``code``, one line, no process of it left, the run it names KILLED, and
+    the stop checkpoint (loadable, RLlib's files in it) at the run's last logged step.
+    Returns the run."""
     from lle_service.checkpoints import load_checkpoint
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    cmd = Command(["train", str(write_experiment(tmp_path)), "--tracking-uri", uri],
-                  tmp_path, ignore_sigint=then is not None)
     seen = cmd.wait_for("env steps 300/")
     processes = cmd.descendants()
     assert any(p.name() == "raylet" for p in processes)
     since = len(cmd.err)
     cmd.proc.send_signal(first)
     if then is not None:
-        # Ignored: training goes on (two more iterations), then SIGTERM stops it.
+        # Ignored: training goes on (two more iterations), then ``then`` stops it.
         cmd.wait_for("env steps", after=seen + 2)
         cmd.proc.send_signal(then)
     assert cmd.finish() == code, cmd.output()
@@ -165,8 +160,8 @@ def test_train_stops_cleanly_on_a_signal(tmp_path, first, then, code):
     assert_all_gone(processes)
 
     client = MlflowClient(tracking_uri=uri)
-    (run,) = client.search_runs([client.get_experiment_by_name("signals").experiment_id])
-    assert run.info.status == "KILLED"
+    runs = client.search_runs([client.get_experiment_by_name("signals").experiment_id])
+    (run,) = [r for r in runs if r.info.status == "KILLED"]
     assert f"MLflow run {run.info.run_id} marked KILLED" in line
     checkpoint = line.split("checkpoint ", 1)[1].split(";", 1)[0]
     module, _, meta = load_checkpoint(checkpoint)
@@ -175,11 +170,29 @@ def test_train_stops_cleanly_on_a_signal(tmp_path, first, then, code):
     steps = int(line.split(" at ", 1)[1].split(" env steps", 1)[0].replace(",", ""))
     logged = client.get_metric_history(run.info.run_id, "env_steps")
     assert steps >= 300 and max(m.step for m in logged) == steps
+    return run
+
+
+# Three cases in two `train` processes (~40 s each): SIGTERM stops the run that first proves
+# an ignored SIGINT stays ignored (SIGINT and SIGTERM share one handler:
+# lle_service/orchestration/signals.py), and a SIGINT that is not ignored stops the second
+# `train` of the SIGKILL test below.
+def test_train_ignoring_sigint_stops_cleanly_on_sigterm(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cmd = Command(["train", str(write_experiment(tmp_path)), "--tracking-uri", uri],
+                  tmp_path, ignore_sigint=True)
+    stop_train(cmd, uri, signal.SIGINT, signal.SIGTERM, 143)
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.get_experiment_by_name("signals").experiment_id
+    assert len(client.search_runs([experiment_id])) == 1
 
 
 def test_sigkill_leaves_a_run_the_next_train_marks_failed(tmp_path):
+    """The next `train` marks the SIGKILLed run FAILED when it starts, then trains on: it is
+    also the case of a SIGINT (not ignored), which stops it cleanly with exit 130."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    cmd = Command(["train", str(write_experiment(tmp_path)), "--tracking-uri", uri], tmp_path)
+    experiment = write_experiment(tmp_path)
+    cmd = Command(["train", str(experiment), "--tracking-uri", uri], tmp_path)
     cmd.wait_for("env steps 200/")
     pid = cmd.proc.pid
     cmd.proc.send_signal(signal.SIGKILL)
@@ -191,16 +204,15 @@ def test_sigkill_leaves_a_run_the_next_train_marks_failed(tmp_path):
     process = json.loads(killed.data.tags["lle_service.process"])
     assert process["pid"] == pid and process["role"] == "train"
 
-    short = write_experiment(tmp_path, stop={"env_steps": 200})
-    again = Command(["train", str(short), "--tracking-uri", uri], tmp_path)
-    assert again.finish(timeout_s=600) == 0, again.output()
+    again = Command(["train", str(experiment), "--tracking-uri", uri], tmp_path)
+    stopped = stop_train(again, uri, signal.SIGINT, None, 130)
     marked = [ln for ln in again.out if ln.startswith("marked MLflow run")]
     assert len(marked) == 1 and killed.info.run_id in marked[0], again.output()
     assert f"its process (pid {pid} " in marked[0] and "is gone" in marked[0]
     runs = {r.info.run_id: r for r in client.search_runs([experiment_id])}
     assert runs[killed.info.run_id].info.status == "FAILED"
     assert "is gone" in runs[killed.info.run_id].data.tags["error"]
-    assert sorted(r.info.status for r in runs.values()) == ["FAILED", "FINISHED"]
+    assert sorted(runs) == sorted([killed.info.run_id, stopped.info.run_id])
 
 
 def test_sweep_stops_cleanly_with_a_checkpoint_and_resumes_from_it(tmp_path):

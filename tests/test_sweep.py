@@ -360,11 +360,13 @@ def test_a_sweep_over_a_gymnasium_id_and_a_robosuite_task_beyond_the_first_twelv
         ray_local, mlflow_server, in_tmp_cwd):
     """Two trials, one per env of the grid: gymnasium:Reacher-v5 (a Gymnasium id, resolved
     again in its trial's process) and Door (a robosuite task beyond the original twelve),
-    300 env steps each; Door's success flag is logged, Reacher has none."""
+    200 env steps each, the last 100 with updates (Door steps at ~30 a second: its steps,
+    not what is asserted, were most of its trial's time); Door's success flag is logged,
+    Reacher has none."""
     sweep = Sweep.model_validate({
         "name": "test-sweep-envs",
-        "base": {**TINY_BASE, "method": "sac", "stop": {"env_steps": 300},
-                 "protocol": {**TINY_BASE["protocol"], "horizon": 50}},
+        "base": {**TINY_BASE, "method": "sac", "stop": {"env_steps": 200},
+                 "protocol": {**TINY_BASE["protocol"], "horizon": 50, "learning_starts": 100}},
         "grid": {"env": ["gymnasium:Reacher-v5", "Door"]},
     })
     result = run_sweep(sweep, tracking_uri=mlflow_server, storage=str(in_tmp_cwd / "tune"),
@@ -379,7 +381,8 @@ def test_a_sweep_over_a_gymnasium_id_and_a_robosuite_task_beyond_the_first_twelv
     for env, run in runs.items():
         assert run.info.status == "FINISHED" and run.data.params["env.name"] == env
         steps = client.get_metric_history(run.info.run_id, "env_steps")
-        assert steps[-1].value >= 300
+        assert steps[-1].value >= 200
+        assert client.get_metric_history(run.info.run_id, "learner/critic_loss")  # it trained
         assert client.get_metric_history(run.info.run_id, "eval/episode_len_mean")[-1].value == 50
     door = client.get_metric_history(runs["Door"].info.run_id, "eval/success_rate")
     assert door and 0.0 <= door[-1].value <= 1.0

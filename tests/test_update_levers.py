@@ -156,3 +156,24 @@ def test_sac_compile_reaches_the_learner_config():
             "stop": {"env_steps": 6000}}))
 
     assert config(True).compile_update is True and config(False).compile_update is False
+
+
+def test_actor_q_values_split_the_first_layer_and_compute_the_same_q_and_action_gradient():
+    """``q_values_of_actions`` (the actor loss's Q, first layer split into feature and action
+    columns) against Q on the concatenated input, the layout docs/design.md §4 states."""
+    module = make_module()
+    features = torch.randn(16, module.lle_feature_dim * 2)
+    actions = (torch.rand(16, 2) * 2 - 1).requires_grad_(True)
+
+    def concatenated(q: torch.nn.Sequential) -> torch.Tensor:
+        return q(torch.cat([features, actions], dim=-1)).squeeze(-1)
+
+    got = module.q_values_of_actions(features, actions)
+    expected = (concatenated(module.q1), concatenated(module.q2))
+    weights = torch.randn(2, 16)
+    got_grad, = torch.autograd.grad((torch.stack(got) * weights).sum(), actions)
+    expected_grad, = torch.autograd.grad((torch.stack(expected) * weights).sum(), actions)
+    for g, e in zip(got, expected):
+        torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got_grad, expected_grad, rtol=1e-5, atol=1e-6)
+    assert got_grad.abs().sum() > 0  # the policy's gradient does reach the actions

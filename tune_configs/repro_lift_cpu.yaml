@@ -1,16 +1,16 @@
-# The reduced-budget reproduction published in docs/results/: SAC vs SAC-LLE on
+# The reduced-budget reproduction published in docs/results/lift_cpu/: SAC vs SAC-LLE on
 # Lift under the robosuite protocol, 5 seeds each (10 Ray Tune trials, two at a time), sized
 # to finish in about 100 minutes on 2 CPU cores.
 #   lle-service sweep tune_configs/repro_lift_cpu.yaml
 #   lle-service report --experiment repro-lift-cpu --out docs/results/lift_cpu
-# Budget arithmetic (measured, docs/results/README.md): a robosuite env step costs ~35 ms and
-# a protocol cycle (2,500 env steps + 1,000 updates) ~2-5 min per trial with two trials
-# sharing 2 cores, so 3,300 random steps + 5 cycles + 3 evaluations of 3 episodes is ~15-20
-# min per trial and 5 rounds of 2 trials ~80-100 min. The paper's d = 128 backbone with scalar
-# tokens is GPU-sized (docs/design.md §4); a CPU-sized one is used here, the same for both
-# methods. The Dexterous Gym catch task is left out: SAC stayed at the random-policy score
-# through 22,500 env steps there (docs/results/README.md), so it would add arms at a budget
-# where nothing learns.
+# Budget arithmetic (measured, docs/results/lift_cpu/README.md): a robosuite env step costs
+# ~35 ms and a protocol cycle (2,500 env steps + 1,000 updates) ~2-5 min per trial with two
+# trials sharing 2 cores, so 3,300 random steps + 5 cycles + 3 evaluations of 3 episodes is
+# ~15-20 min per trial and 5 rounds of 2 trials ~80-100 min. The paper's d = 128 backbone with
+# scalar tokens is GPU-sized (docs/design.md §4); a CPU-sized one is used here, the same for
+# both methods. The Dexterous Gym catch task is left out: SAC stayed at the random-policy score
+# through 22,500 env steps there (docs/results/lift_cpu/README.md), so it would add arms at a
+# budget where nothing learns.
 name: repro-lift-cpu
 base:
   env: Lift

@@ -25,6 +25,7 @@ from lle_service.report.data import (
 from lle_service.report.page import Page
 from lle_service.report.plots import method_colours
 from lle_service.report.provenance_check import check_provenance
+from lle_service.report.reconstruction_controls import controls_section
 from lle_service.report.references import (
     TABLE_FILE,
     ReferenceEntry,
@@ -41,11 +42,13 @@ from lle_service.report.sections import (
     final_scores_section,
     improvement_section,
     notes_section,
+    power_section,
     provenance_section,
     references_section,
     runs_section,
     sample_efficiency_section,
     sensitivity_section,
+    steps_to_level_section,
 )
 from lle_service.report.selection import place_runs, prepare_out_dir
 from lle_service.report.summary import summary_section
@@ -126,20 +129,24 @@ def build_report(options: ReportOptions) -> ReportResult:
     per_env = final_scores_section(ctx, scores, final_scores(ctx, success) if success else [])
     across = aggregate_section(ctx, scores)
     sample_efficiency_section(ctx)
+    steps = steps_to_level_section(ctx, scores)
     improvements = improvement_section(ctx, scores)
+    power = power_section(ctx, scores)
     sensitivity_section(ctx, scores)
     if tuning is not None:
         tuning_section(ctx, tuning)
         sampled_sensitivity_section(ctx, tuning)
     if options.checkpoints:
         checkpoint_section(ctx, client)
+        controls_section(ctx, client)
     compute_section(ctx)
     provenance_section(ctx, provenance)
     runs_section(ctx, excluded)
     references_section(ctx)
     notes_section(ctx)
     with ctx.page.inserting_at(summary_at):
-        summary_section(ctx, provenance, len(excluded), per_env, across, improvements)
+        summary_section(ctx, provenance, len(excluded), per_env, across, improvements, steps,
+                        power)
     page = ctx.page.write(out / PAGE_FILE)
     run_id = mlflow_ui = None
     if options.log:

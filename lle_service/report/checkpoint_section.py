@@ -129,7 +129,7 @@ def checkpoint_section(ctx: ReportContext, client: MlflowClient) -> None:
     for note in results.notes:
         ctx.page.text(f"skipped: {note}", note=True)
     if not results.summary:
-        ctx.page.text("No sac or sac_lle run with a checkpoint artifact.", note=True)
+        ctx.page.text("No sac, sac_lle or sac_recon run with a checkpoint artifact.", note=True)
         return
     ctx.page.csv_link(write_csv(ctx.table("local_reconstruction_error.csv"),
                                 ["env", "method", "seed", "run_id", "error"], results.error_rows))

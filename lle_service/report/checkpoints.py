@@ -1,5 +1,6 @@
 """Checkpoint-based parts of ``lle-service report``: the local reconstruction error of ``sac``
-vs ``sac_lle`` (the paper's histogram) and the attention maps of ``sac_lle``.
+vs ``sac_lle`` (the paper's histogram, with ``sac_recon`` beside them) and the attention maps
+of ``sac_lle``.
 
 Each analysed run's ``checkpoint/`` artifact is loaded and its deterministic policy rolled
 out on a fresh env with held-out seeds (:func:`lle_service.rollout.rollout`). The embedding
@@ -7,10 +8,12 @@ whose neighbourhood structure is measured:
 
 * ``sac``: the reward encoder's features f(s) = e_r(s) (``module.features``), the only
   representation plain SAC has;
+* ``sac_recon``: the same features f(s) = e_r(s), the z its decoder reconstructs x from (its
+  auxiliary loss shapes them directly);
 * ``sac_lle``: the LLE encoder's z_lle = e_lle(s) (``module.lle_embedding``), the
   representation the LLE losses shape.
 
-Both are d-dimensional. The error is :func:`rllib_models.lle.local_reconstruction_error`
+All are d-dimensional. The error is :func:`rllib_models.lle.local_reconstruction_error`
 over all states of a run's rollouts, with k = min(10, d) neighbours (the metric is only
 informative for k <= d) and ``normalize=True`` (divided by the embedding's mean per-dimension
 variance, so an embedding is not rewarded for merely being small: the two encoders' scales
@@ -34,6 +37,8 @@ from rllib_models.lle import local_reconstruction_error
 #: Methods whose embedding is measured, and how each is described in the report.
 EMBEDDINGS = {
     "sac": "reward encoder features f(s) = e_r(s) (module.features)",
+    "sac_recon": "reward encoder features f(s) = e_r(s), the z its decoder reconstructs x "
+                 "from (module.features)",
     "sac_lle": "LLE encoder z_lle = e_lle(s) (module.lle_embedding)",
 }
 ATTENTION_METHOD = "sac_lle"
@@ -54,7 +59,7 @@ class CheckpointAnalysis:
 def embedding(module: Any, method: str, obs: torch.Tensor) -> torch.Tensor:
     """The embedding measured for ``method`` (see the module docstring): [N, d]."""
     with torch.no_grad():
-        if method == "sac":
+        if method in ("sac", "sac_recon"):
             return module.features(obs)
         if method == "sac_lle":
             return module.lle_embedding(obs)

@@ -12,7 +12,13 @@ from pathlib import Path
 from typing import Callable
 
 from lle_service.report.page import slug
-from lle_service.report.stats import DEFAULT_METRIC, NORMALIZATIONS, TRAINING_METRIC
+from lle_service.report.stats import (
+    BASELINE_METHOD,
+    DEFAULT_LEVEL_FRACTIONS,
+    DEFAULT_METRIC,
+    NORMALIZATIONS,
+    TRAINING_METRIC,
+)
 
 
 def _int_at_least(minimum: int) -> Callable[[str], int]:
@@ -23,6 +29,18 @@ def _int_at_least(minimum: int) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+def _fractions(text: str) -> tuple[float, ...]:
+    """``0.5,0.8`` -> (0.5, 0.8): distinct fractions in (0, 1], ascending."""
+    try:
+        values = sorted({float(part) for part in text.split(",") if part.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"not a comma-separated list of numbers: {text!r}") from None
+    if not values or not all(0 < v <= 1 for v in values):
+        raise argparse.ArgumentTypeError(f"fractions must be in (0, 1], got {text!r}")
+    return tuple(values)
 
 
 def _error(err: BaseException) -> int:
@@ -71,6 +89,7 @@ def run_report(args: argparse.Namespace) -> int:
                 bootstrap_reps=args.bootstrap_reps, bootstrap_seed=args.bootstrap_seed,
                 checkpoints=not args.no_checkpoints, checkpoint_seeds=args.checkpoint_seeds,
                 episodes=args.episodes, log=not args.no_log,
+                level_fractions=args.level_fractions,
             )
             result = build_report(options)
     except (ReportError, OutputError, TrackingError) as err:
@@ -89,11 +108,13 @@ def register_report(p: argparse.ArgumentParser) -> None:
     p.description = ("Read the runs of an MLflow experiment (or of a sweep) and write a report "
                     "folder: index.html with provenance, evaluation curves, rliable aggregates "
                     "(IQM, median, mean, optimality gap with stratified-bootstrap CIs), "
-                    "performance profiles, IQM sample-efficiency curves, probabilities of "
-                    "improvement, ablations, sensitivity, checkpoint analyses and a compute "
-                    "table (PNG + SVG figures, CSV tables). Logs it as the artifacts of a new "
-                    "run tagged lle_service.report=1. Only FINISHED runs are averaged; others "
-                    "are listed.")
+                    "performance profiles, IQM sample-efficiency curves, env steps to a "
+                    "fraction of sac's final level, probabilities of improvement, the "
+                    "smallest detectable difference (power), ablations, sensitivity, "
+                    "checkpoint analyses with their controls and a compute table (PNG + SVG "
+                    "figures, CSV tables). Logs it as the artifacts of a new run tagged "
+                    "lle_service.report=1. Only FINISHED runs are averaged; others are "
+                    "listed.")
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--experiment", metavar="NAME", help="MLflow experiment name")
     which.add_argument("--sweep-id", metavar="ID",
@@ -129,6 +150,12 @@ def register_report(p: argparse.ArgumentParser) -> None:
                    help="bootstrap replications of the rliable CIs (default 2000)")
     p.add_argument("--bootstrap-seed", metavar="N", type=int, default=0,
                    help="seed of the bootstrap (default 0)")
+    default_fractions = ",".join(f"{f:g}" for f in DEFAULT_LEVEL_FRACTIONS)
+    p.add_argument("--level-fractions", metavar="F[,F...]", type=_fractions,
+                   default=DEFAULT_LEVEL_FRACTIONS,
+                   help=f"fractions of {BASELINE_METHOD}'s final IQM normalised score whose "
+                        "env steps to reach the report gives per variant, per env and across "
+                        f"envs (default {default_fractions})")
     p.add_argument("--no-checkpoints", action="store_true",
                    help="skip the checkpoint analyses (attention maps, local reconstruction "
                         "error): they build envs and roll out policies, the slow part")
@@ -214,7 +241,8 @@ def run_references(args: argparse.Namespace) -> int:
         entries = refs.upsert(entries, entry)
         if not args.dry_run:  # after each env: a long robosuite measurement is never lost
             refs.save_table(entries, table)
-        upper = "none" if entry.upper.value is None else f"{entry.upper.value:g}"
+        upper = ("none" if entry.upper.value is None
+                 else f"{entry.upper.value:g} ({entry.upper.kind})")
         success = ("" if entry.random.success_rate is None
                    else f", success rate {entry.random.success_rate:.2f}")
         print(f"{name} (horizon {entry.horizon}): random-policy return "

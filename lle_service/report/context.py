@@ -11,7 +11,7 @@ from lle_service.report.data import (
     RunSource,
 )
 from lle_service.report.page import Page
-from lle_service.report.stats import DEFAULT_METRIC
+from lle_service.report.stats import DEFAULT_LEVEL_FRACTIONS, DEFAULT_METRIC
 
 if TYPE_CHECKING:
     from lle_service.report.references import ReferenceEntry
@@ -41,6 +41,8 @@ class ReportOptions:
     checkpoint_seeds: int = 3
     episodes: int = 2
     log: bool = True
+    #: Fractions of sac's final level whose env steps to reach the report gives.
+    level_fractions: tuple[float, ...] = DEFAULT_LEVEL_FRACTIONS
 
 
 @dataclass(frozen=True)

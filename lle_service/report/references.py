@@ -11,10 +11,14 @@ moves another method's normalised score):
   as the runs. ``lle-service references`` measures it and stores it in the versioned table
   :data:`TABLE_FILE` (JSON, committed to the repository) with the commit, versions, seeds
   and per-episode returns of the measurement.
-* **upper**: the env's maximum return where it is known (:func:`upper_reference`, each with
-  its derivation), else none. There is no published upper reference for the envs here that
-  is comparable at our budgets; where the maximum is unknown the table says so plainly and
-  the env is never normalised.
+* **upper** (:func:`upper_reference`, each with its source), of one of two kinds:
+  ``maximum``, the env's maximum return where its reward definition bounds it (0 for
+  Pendulum, the horizon for the dense catch tasks and robosuite, 0 for the dense Fetch
+  tasks), or ``published``, where the return has no useful bound, a published score that a
+  competent SAC reaches, at the budget its source states (HalfCheetah, Reacher, Pusher), so a
+  normalised score above 1 beats that result. A published score holds only at the registered
+  horizon and default options it was reached with; elsewhere, and for an env with neither,
+  the table says so plainly and the env is never normalised.
 
 The Gymnasium and Dexterous Gym measurements are exactly reproducible from their seeds; the
 robosuite ones are not quite: two fresh ``Lift`` envs reset with the same seeds diverge within
@@ -30,6 +34,7 @@ aggregated only within itself, on raw scores.
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -53,16 +58,63 @@ _DEXGYM_SPARSE = "0: the sparse reward success - 1 is in {-1, 0} per step (Dexte
 _ROBOSUITE = ("horizon x reward_scale (1.0): robosuite normalises every task's reward so that "
               "its maximum per step equals reward_scale (robosuite 1.5 task docstrings, e.g. "
               "Lift.reward)")
-_NONE = {"HalfCheetah-v5": "none: the return has no maximum, and no published score at a "
-                           "comparable budget is used; raw scores only"}
+_FETCH_DENSE = ("0: the dense reward -||achieved_goal - desired_goal|| is <= 0 per step "
+                "(gymnasium-robotics Fetch documentation, https://robotics.farama.org/envs/fetch/); "
+                "not attainable: the goal is sampled up to 0.15 m per axis from the start "
+                "(target_range), so the first steps go to getting there; no published return of "
+                "the dense tasks was found")
+#: Fetch tasks with the dense reward (every version: the reward is the same since v1).
+_FETCH_DENSE_ID = re.compile(r"^Fetch(?:Reach|Push|Slide|PickAndPlace)Dense-v\d+$")
+#: Published scores of a competent SAC, per Gymnasium id, with the horizon they were reached
+#: at (the id's registered TimeLimit): (horizon, score, source). These returns have no bound
+#: that says anything (HalfCheetah has none at all; Reacher's and Pusher's 0 needs every
+#: distance in the reward at 0 from the first step), so the reference is a stated good score.
+_PUBLISHED: dict[str, tuple[int, float, str]] = {
+    "HalfCheetah-v5": (1000, 9634.89, (
+        "published: CleanRL sac_continuous_action.py on HalfCheetah-v2, 1M env steps, "
+        "training episodic return 9634.89 +- 1423.73 over 3 seeds, "
+        "https://docs.cleanrl.dev/rl-algorithms/sac/#experiment-results (the same table "
+        "reads ~11,250 at 1M steps off the SAC paper's figure, arXiv 1812.05905); above "
+        "Gymnasium's registered reward_threshold 4800")),
+    "Pusher-v5": (100, -22.45, (
+        "published: CleanRL sac_continuous_action.py on Pusher-v4, 1M env steps, training "
+        "episodic return -22.45 +- 0.51 over 3 seeds, "
+        "https://docs.cleanrl.dev/rl-algorithms/sac/#experiment-results; v5 keeps v4's "
+        "reward weights (it takes the distances after the physics step and makes the object "
+        "denser than air); Gymnasium's registered reward_threshold 0.0 is only the bound")),
+    "Reacher-v5": (50, -2.6, (
+        "published: Tianshou SAC on Reacher-v2, 1M env steps, max average "
+        "return -2.6 +- 0.2 over 10 seeds, "
+        "https://github.com/thu-ml/tianshou/blob/master/examples/mujoco/README.md#sac; above "
+        "Gymnasium's registered reward_threshold -3.75")),
+}
+
+
+#: Kinds of upper reference: a bound from the reward's definition, a published score of a
+#: competent agent (normalised scores above 1 beat it), or none (``value`` None).
+UPPER_KINDS = ("maximum", "published", "none")
 
 
 @dataclass(frozen=True)
 class UpperReference:
-    """An env's upper reference: ``value`` None means none exists (``source`` says why)."""
+    """An env's upper reference: ``value`` None means none exists (``source`` says why);
+    ``kind`` is one of :data:`UPPER_KINDS`."""
 
     value: float | None
     source: str
+    kind: str = "maximum"
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "UpperReference":
+        """Read an entry's ``upper``; one written before ``kind`` existed (every upper was
+        then a bound) is a ``maximum``, or ``none`` without a value."""
+        value = data["value"]
+        kind = data.get("kind") or ("maximum" if value is not None else "none")
+        if kind not in UPPER_KINDS:
+            raise ValueError(f"upper reference kind {kind!r}, expected one of "
+                             f"{', '.join(UPPER_KINDS)}")
+        return cls(value=None if value is None else float(value), source=str(data["source"]),
+                   kind=kind)
 
 
 @dataclass(frozen=True)
@@ -91,12 +143,15 @@ class ReferenceEntry:
 
     @property
     def usable(self) -> bool:
-        """Both references exist and differ (normalisation is defined)."""
-        return self.upper.value is not None and self.upper.value != self.random.return_mean
+        """Both references exist and the upper one is above the random policy's, so the
+        normalised score increases with the score (returns may be negative: Reacher,
+        Pusher, Fetch)."""
+        return self.upper.value is not None and self.upper.value > self.random.return_mean
 
     def normalize(self, score: float) -> float:
-        """(score - random) / (upper - random): 0 = random policy, 1 = the env's maximum."""
-        assert self.upper.value is not None
+        """(score - random) / (upper - random): 0 = random policy, 1 = the upper reference
+        (the env's maximum, or a published score)."""
+        assert self.usable, f"{self.env}: no usable upper reference"
         return (score - self.random.return_mean) / (self.upper.value - self.random.return_mean)
 
     def to_json(self) -> dict[str, Any]:
@@ -108,27 +163,45 @@ class ReferenceEntry:
     def from_json(cls, data: Mapping[str, Any]) -> "ReferenceEntry":
         return cls(env=str(data["env"]), horizon=int(data["horizon"]),
                    options=dict(data.get("options") or {}),
-                   random=RandomScore(**data["random"]), upper=UpperReference(**data["upper"]),
+                   random=RandomScore(**data["random"]),
+                   upper=UpperReference.from_json(data["upper"]),
                    measured=dict(data.get("measured") or {}))
 
 
 def upper_reference(env: str, options: Mapping[str, Any], horizon: int) -> UpperReference:
-    """The env's maximum return at ``horizon`` where its reward definition bounds it."""
+    """The env's upper reference at ``horizon`` with resolved ``options``: its maximum return
+    where its reward definition bounds it, else a published score where one is known (for
+    the id's default options at its registered horizon only), else none."""
     from lle_service.envs import get_env_spec
+    from lle_service.envs.gymnasium_ids import is_gymnasium_id, split_name
 
-    del options  # no option of the registered envs changes the reward's bound
     family = get_env_spec(env).family
-    if env == "Pendulum-v1":
-        return UpperReference(0.0, _PENDULUM)
-    if env == "InvertedPendulum-v5":
-        return UpperReference(float(horizon), _INVERTED_PENDULUM)
+    if family == "gymnasium":
+        # A built-in gymnasium env is named by its id; gymnasium:[module:]<id> names one too.
+        gym_id = split_name(env)[1] if is_gymnasium_id(env) else env
+        if options:  # gymnasium.make keyword arguments can change the reward itself
+            return UpperReference(None, "none: the references hold for the id's default "
+                                        "options; raw scores only", "none")
+        if gym_id == "Pendulum-v1":
+            return UpperReference(0.0, _PENDULUM)
+        if gym_id == "InvertedPendulum-v5":
+            return UpperReference(float(horizon), _INVERTED_PENDULUM)
+        if _FETCH_DENSE_ID.match(gym_id):
+            return UpperReference(0.0, _FETCH_DENSE)
+        if gym_id in _PUBLISHED:
+            at, score, source = _PUBLISHED[gym_id]
+            if horizon == at:
+                return UpperReference(score, source, "published")
+            return UpperReference(None, f"none: the published score {score:g} was reached at "
+                                        f"horizon {at}, not {horizon}; raw scores only", "none")
+    # The other families: no option of theirs changes the reward's bound.
     if family == "dexgym":
         if "Sparse" in env:
             return UpperReference(0.0, _DEXGYM_SPARSE)
         return UpperReference(float(horizon), _DEXGYM_DENSE)
     if family == "robosuite":
         return UpperReference(float(horizon), _ROBOSUITE)
-    return UpperReference(None, _NONE.get(env, "none known for this env; raw scores only"))
+    return UpperReference(None, "none known for this env; raw scores only", "none")
 
 
 def default_horizon(env: str) -> int | None:

@@ -1,6 +1,7 @@
 """The numbers behind ``lle-service report``: learning curves, final scores, normalisation,
 rliable aggregates with stratified-bootstrap CIs, performance profiles, IQM sample-efficiency
-curves, probabilities of improvement, sensitivity and the compute table.
+curves, env steps to a level, probabilities of improvement, power, sensitivity and the
+compute table.
 
 Plain numpy (and rliable) on plain data: nothing here talks to MLflow or draws. Definitions
 (rliable: Agarwal et al., "Deep RL at the Edge of the Statistical Precipice",
@@ -23,9 +24,11 @@ NeurIPS 2021):
   logged points when it logged none exactly there; the final-scores table says which).
 * **Normalisation** (``reference``, the default): per env, ``(score - random) / (upper -
   random)`` with the env's fixed references (:mod:`lle_service.report.references`: the
-  uniform-random policy's measured return and the env's maximum), never quantities of the
-  compared runs; an env without both references is aggregated only within itself, on raw
-  scores. ``none``: raw scores everywhere (across-env aggregates then mix return scales).
+  uniform-random policy's measured return and the env's upper reference: its maximum return,
+  or a published score of a competent SAC where the return has no useful bound), never
+  quantities of the compared runs; an env without both references is aggregated only
+  within itself, on raw scores. ``none``: raw scores everywhere (across-env aggregates then
+  mix return scales).
   Min-max over the compared runs is refused: a normalised score would move when a method is
   added, and the best and worst run of an env are pinned to 1 and 0.
 * **Aggregates** (rliable): a variant's scores form a (runs x tasks) matrix (rows: the seeds
@@ -42,7 +45,29 @@ NeurIPS 2021):
 * **Probability of improvement** P(X > Y): per task the Mann-Whitney probability that a
   run of X beats a run of Y (ties count 1/2), averaged over the common tasks, with a
   stratified independent-samples bootstrap CI (rliable). Rank based, so raw and normalised
-  scores give the same value: it is computed on raw final scores over every common env.
+  scores give the same value: it is computed on raw final scores over every common env,
+  and per env where two variants share more than one.
+* **Env steps to a level**: per env with references, the level = fraction (``0.5`` and
+  ``0.8`` by default) x the IQM over the runs of :data:`BASELINE_METHOD` (``sac``) of their
+  normalised final scores (no level where that IQM is <= 0, or where the env has no
+  references: a fraction of a raw return is no level when returns are negative). Per run,
+  the first evaluated step <= the env's final budget at which its normalised evaluation
+  return is >= the level; a run that never gets there is *censored* and counts as the
+  budget, the largest possible value. Per env and variant: IQM over runs of those steps;
+  across envs: IQM over runs x envs of steps / budget (1 = censored); stratified-bootstrap
+  95% CIs. The IQM drops the top quarter, so it is exactly the IQM of the unknown true
+  steps while at most floor(N / 4) of its N values are censored
+  (:func:`iqm_unaffected_by_censoring`), and a lower bound beyond; the tables count the
+  censored runs and say which case holds.
+* **Power** (smallest detectable difference): for sac_lle against each other variant, per
+  env and across the referenced envs they share, the smallest true difference that a
+  two-sided test at :data:`POWER_ALPHA` (0.05) detects with probability :data:`POWER` (0.8),
+  at the observed spread and seeds. Mean: Welch's t-test, its standard error and
+  Welch-Satterthwaite degrees of freedom from each method's per-env sample SDs
+  (:func:`mean_difference_se`), the difference solved from the noncentral t distribution
+  (:func:`minimum_detectable_difference`). IQM: a z-test, each IQM's standard error read off
+  its stratified-bootstrap 95% CI as width / (2 x 1.96) (:func:`se_from_ci`; the IQM's
+  sampling distribution has no closed form, so this is an approximation).
 * **Small n**: a cell (an env x variant, or a variant's runs per task) with fewer than
   :data:`MIN_RUNS` runs is marked in every table and figure and its CI labelled not
   meaningful (a bootstrap over 2-4 runs mostly resamples the same values; with n = 2,
@@ -446,3 +471,107 @@ def binned_means(x: Sequence[float], y: Sequence[float], *, log: bool,
         out.append(Bin(float(low), float(high), float(center), int(values.size), mean,
                        mean - half, mean + half))
     return out
+
+
+# ---- steps to a fraction of the baseline's final level ---------------------------------
+
+#: The method whose final level defines the steps-to-level targets.
+BASELINE_METHOD = "sac"
+#: Default fractions of the baseline's final level (``--level-fractions``): 0.5, where the
+#: curves are still steep and the methods' speeds differ most, and 0.8, close to the final
+#: level but below it, so most baseline runs reach it within the budget.
+DEFAULT_LEVEL_FRACTIONS = (0.5, 0.8)
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """A run's first evaluated step at or above a level, or the budget (``censored``) if it
+    never got there by the budget."""
+
+    step: float
+    censored: bool
+
+
+def first_crossing(series: Series, level: float, budget: float) -> Crossing:
+    """The first logged step <= ``budget`` whose value is >= ``level``; censored at
+    ``budget`` where none is. Logged steps only: a level reached between two evaluations
+    counts at the later one, as the evaluation curves show it."""
+    hits = np.flatnonzero((series.steps <= budget) & (series.values >= level))
+    if hits.size:
+        return Crossing(float(series.steps[hits[0]]), False)
+    return Crossing(float(budget), True)
+
+
+def iqm_unaffected_by_censoring(censored: int, total: int) -> bool:
+    """Whether the IQM of ``total`` values, ``censored`` of which are lower bounds set to
+    the largest possible value (the budget), equals the IQM of the true values: it does as
+    long as every censored value lies in the trimmed top quarter, i.e. ``censored <=
+    floor(total / 4)`` (the IQM, like ``scipy.stats.trim_mean(x, 0.25)``, drops
+    ``floor(0.25 total)`` values at each end). Beyond that the IQM is a lower bound."""
+    return censored <= int(0.25 * total)
+
+
+# ---- power: the smallest difference the design could detect -----------------------------
+
+#: The power analysis' significance level (two-sided) and power.
+POWER_ALPHA = 0.05
+POWER = 0.8
+
+
+def minimum_detectable_difference(se: float, df: float = math.inf, *,
+                                  alpha: float = POWER_ALPHA, power: float = POWER) -> float:
+    """The smallest true difference a two-sided level-``alpha`` t-test of a difference with
+    standard error ``se`` and ``df`` degrees of freedom (a z-test for ``df = inf``) rejects
+    with probability ``power``: the ``delta`` solving P(|T| > t_{1-alpha/2, df}) = power
+    for T ~ noncentral t(df, delta / se). NaN where ``se`` or ``df`` is undefined."""
+    from scipy import optimize
+    from scipy import stats as scipy_stats
+
+    if not (math.isfinite(se) and se >= 0) or math.isnan(df) or df <= 0:
+        return math.nan
+    if se == 0:
+        return 0.0
+    if math.isinf(df):
+        z = float(scipy_stats.norm.ppf(1 - alpha / 2))
+
+        def rejects(nc: float) -> float:
+            return float(scipy_stats.norm.sf(z - nc) + scipy_stats.norm.cdf(-z - nc))
+    else:
+        t = float(scipy_stats.t.ppf(1 - alpha / 2, df))
+
+        def rejects(nc: float) -> float:
+            # P(T < -t) as P(T' > t) with T' ~ nct(df, -nc): scipy's nct.cdf returns NaN far
+            # in the lower tail, where its sf of the mirrored variable returns the ~0.
+            return float(scipy_stats.nct.sf(t, df, nc) + scipy_stats.nct.sf(t, df, -nc))
+
+    high = 1.0
+    while rejects(high) < power:  # the power grows with the noncentrality
+        high *= 2
+    return se * float(optimize.brentq(lambda nc: rejects(nc) - power, 0.0, high, xtol=1e-10))
+
+
+def mean_difference_se(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(standard error, Welch-Satterthwaite degrees of freedom) of the difference of the
+    across-task means (1/m) sum_j (mean x_j - mean y_j) of two (runs x tasks) matrices
+    over the same m tasks: each (method, task) contributes c = s^2 / (n m^2) (s: its
+    sample standard deviation, ddof = 1, over its n runs), se = sqrt(sum c), df = (sum c)^2
+    / sum(c^2 / (n - 1)). For one task: Welch's two-sample t-test. NaN below 2 runs."""
+    if x.shape[0] < 2 or y.shape[0] < 2 or x.shape[1] != y.shape[1]:
+        return math.nan, math.nan
+    tasks = x.shape[1]
+    parts = [(np.var(m, axis=0, ddof=1) / (m.shape[0] * tasks ** 2), m.shape[0] - 1)
+             for m in (x, y)]
+    total = float(sum(c.sum() for c, _ in parts))
+    if total == 0:
+        return 0.0, math.inf
+    denominator = float(sum((c ** 2).sum() / dof for c, dof in parts))
+    return math.sqrt(total), (total ** 2 / denominator if denominator > 0 else math.inf)
+
+
+def se_from_ci(low: float, high: float, confidence: float = CONFIDENCE) -> float:
+    """A standard error read off a ``confidence`` CI as its width / (2 z): exact for a
+    normal estimate, an approximation for a percentile bootstrap CI (used for the IQM,
+    whose sampling distribution has no closed form)."""
+    from scipy import stats as scipy_stats
+
+    return (high - low) / (2 * float(scipy_stats.norm.ppf(0.5 + confidence / 2)))
