@@ -2,7 +2,7 @@
 # (the paper's closest baseline) on three simulated robotic tasks that SAC trains to more
 # than halfway from the random policy to a published SAC score within this budget on 2 CPU
 # cores (chosen by the pilots of tune_configs/pilots_learning_regime.yaml). 10 seeds each
-# (the paper's count): 90 Ray Tune trials, two at a time, about 95 minutes.
+# (the paper's count): 90 Ray Tune trials, two at a time: 78 minutes on 2 vCPUs (measured).
 #   lle-service sweep tune_configs/learning_regime.yaml
 #   lle-service report --experiment learning-regime --out docs/results/learning_regime
 # These are not the paper's tasks (robosuite, Dexterous Gym): those need ~1M env steps per

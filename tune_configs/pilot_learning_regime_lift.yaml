@@ -1,8 +1,9 @@
 # The Lift pilot of docs/results/learning_regime/: does `sac` leave the random policy's band
 # on robosuite Lift under the default UTD-1 protocol within the per-trial budget the
 # comparison could afford there? Two hours of 2 cores for 3 methods x 5 seeds, two trials at
-# a time, leaves each trial about 16 minutes; at Lift's measured env speed (about 30 env
-# steps/s per trial with UTD-1 updates on this backbone) that is about 28,000 env steps.
+# a time, leaves each trial about 16 minutes: about 28,000 env steps with evaluations at the
+# ~30 env steps/s estimated beforehand (measured in this pilot: ~50 env steps/s, 28,000
+# steps and 4 evaluations in 14 minutes; docs/results/learning_regime/README.md).
 # Same CPU backbone and protocol as tune_configs/learning_regime.yaml, one seed.
 #   lle-service sweep tune_configs/pilot_learning_regime_lift.yaml
 name: pilots-learning-regime
