@@ -38,7 +38,6 @@ def main() -> None:
     experiment = client.get_experiment_by_name(args.experiment)
     if experiment is None:
         raise SystemExit(f"--experiment: no MLflow experiment {args.experiment!r}")
-    finals: dict[tuple[str, str], list[float]] = defaultdict(list)
     by_seed: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
     errors: dict[tuple[str, str], list[float]] = defaultdict(list)
     for run in client.search_runs([experiment.experiment_id], max_results=10_000):
@@ -47,16 +46,15 @@ def main() -> None:
                 or "eval/episode_return_std" not in metrics):
             continue
         key = (tags["env"], tags["method"])
-        finals[key].append(metrics["eval/episode_return_mean"])
         by_seed[key][int(tags["seed"])] = metrics["eval/episode_return_mean"]
         episodes = int(run.data.params["eval.episodes"])
         errors[key].append(metrics["eval/episode_return_std"] / math.sqrt(episodes))
     print("env,method,runs,eval_standard_error_median,between_run_std,ratio")
-    for key in sorted(finals):
-        if len(finals[key]) < 2:
+    for key, finals in sorted(by_seed.items()):
+        if len(finals) < 2:
             continue
-        se, spread = statistics.median(errors[key]), statistics.stdev(finals[key])
-        print(f"{key[0]},{key[1]},{len(finals[key])},{se:.3f},{spread:.3f},{se / spread:.2f}")
+        se, spread = statistics.median(errors[key]), statistics.stdev(finals.values())
+        print(f"{key[0]},{key[1]},{len(finals)},{se:.3f},{spread:.3f},{se / spread:.2f}")
     print_paired(by_seed)
 
 

@@ -12,7 +12,8 @@ this line. Episodes are seeded seed, seed + 1, ... through the service's own env
 construction (``lle_service.envs.make_env``, default options and registered horizon, the
 same path `lle-service references` measures the random policy on). Prints one line per env:
 the mean and std of the returns and the mean in the report's normalised units
-((score - random) / (upper - random), from lle_service/report/reference_scores.json).
+((score - random) / (upper - random), with the reference entry of the env's default horizon
+and options in lle_service/report/reference_scores.json, as a run of it would use).
 With ``--final-scores`` (a report's per-run table) it also prints, per env and variant, how
 many runs' final evaluation returns are above the hold-still mean, and their mean.
 """
@@ -21,17 +22,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-REFERENCES = REPO / "lle_service" / "report" / "reference_scores.json"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def zero_action_returns(env_name: str, episodes: int, seed: int) -> list[float]:
@@ -64,19 +61,24 @@ def main() -> None:
     parser.add_argument("--final-scores", type=Path,
                         help="a report's tables/final_scores.csv, read against the line")
     args = parser.parse_args()
-    entries = {e["env"]: e for e in json.loads(REFERENCES.read_text())["entries"]}
+    from lle_service.report.references import (default_horizon, load_table,
+                                                resolved_options)
+
+    entries = load_table()
     print("env,zero_action_mean,zero_action_std,random_mean,upper,zero_action_normalised")
     still: dict[str, float] = {}
     for name in args.envs:
         returns = zero_action_returns(name, args.episodes, args.seed)
         mean, std = float(np.mean(returns)), float(np.std(returns))
         still[name] = mean
-        entry = entries.get(name)
-        if entry is None or entry.get("upper", {}).get("value") is None:
+        horizon, options = default_horizon(name), resolved_options(name, None)
+        entry = next((e for e in entries if (e.env, e.horizon, e.options)
+                      == (name, horizon, options)), None)
+        if entry is None or not entry.usable:
             print(f"{name},{mean:.2f},{std:.2f},,,")
             continue
-        low, high = entry["random"]["return_mean"], entry["upper"]["value"]
-        print(f"{name},{mean:.2f},{std:.2f},{low:.2f},{high:.2f},{(mean - low) / (high - low):.3f}")
+        print(f"{name},{mean:.2f},{std:.2f},{entry.random.return_mean:.2f},"
+              f"{entry.upper.value:.2f},{entry.normalize(mean):.3f}")
     if args.final_scores:
         print_against_still(args.final_scores, still)
 
