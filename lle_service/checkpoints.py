@@ -68,13 +68,35 @@ def write_checkpoint_files(
     """Write ``module_state.pt`` and ``lle_service.json`` into the checkpoint folder
     ``path`` (next to RLlib's files); returns the metadata. ``tracking_uri`` is redacted
     again here, so no caller can store a credential by mistake."""
+    return _write_files(path, module_state(algo), experiment, run_id=run_id,
+                        tracking_uri=tracking_uri)
+
+
+#: Where a batched seed's checkpoint keeps its RLModule (``RLModule.from_checkpoint``).
+RL_MODULE_DIR = "rl_module"
+
+
+def write_module_checkpoint(
+    path: Path, module: Any, state: dict[str, Any], experiment: Experiment, *,
+    run_id: str | None, tracking_uri: str | None,
+) -> dict[str, Any]:
+    """A checkpoint of one module (a seed of a batched trial, ``orchestration.seed_batch``):
+    ``module_state.pt`` (``state``: its own tensors) and ``lle_service.json``, as
+    ``write_checkpoint_files`` writes them, and the module's own RLlib checkpoint under
+    ``rl_module/`` (``RLModule.from_checkpoint`` loads it)."""
+    module.save_to_path(str(path / RL_MODULE_DIR))
+    return _write_files(path, state, experiment, run_id=run_id, tracking_uri=tracking_uri)
+
+
+def _write_files(path: Path, state: dict[str, Any], experiment: Experiment, *,
+                 run_id: str | None, tracking_uri: str | None) -> dict[str, Any]:
     import torch
 
     from lle_service.tracking import redact_uri
 
     weights_path = path / WEIGHTS_FILE
     tmp = path / f".{WEIGHTS_FILE}.tmp"
-    torch.save(module_state(algo), tmp)
+    torch.save(state, tmp)
     os.replace(tmp, weights_path)  # never a half-written weights file under the real name
     meta = {
         "experiment": experiment.model_dump(mode="json"),

@@ -59,10 +59,32 @@ def _run_validate(args: argparse.Namespace) -> int:
             print(f"OK {path}: experiment {config.run_name} "
                   f"({config.stop.env_steps:,} env steps, protocol {config.protocol.preset})")
         else:
-            sampled = (f" ({len(config.grid_points())} grid point(s) x {config.num_samples} "
-                       f"{config.search.algorithm} sample(s))" if config.search else "")
-            print(f"OK {path}: sweep '{config.name}' with {trials} trial(s){sampled}")
+            grid = (f"{len(config.trial_points())} batched grid trial(s)" if config.batched
+                    else f"{len(config.grid_points())} grid point(s)")
+            sampled = (f" ({grid} x {config.num_samples} {config.search.algorithm} "
+                       "sample(s))" if config.search else "")
+            print(f"OK {path}: sweep '{config.name}' with {trials} trial(s){sampled}"
+                  f"{_batch_summary(config)}")
     return 1 if failed else 0
+
+
+def _batch_summary(sweep) -> str:
+    """For a batched sweep: the runs, the seeds per trial and the largest trial's memory
+    against what this machine has available."""
+    if not sweep.batched:
+        return ""
+    from lle_service.config.resources import _gib, available_memory_bytes, largest_trial
+
+    runs = len(sweep.grid_points()) * sweep.num_samples
+    text = f", {runs} runs: up to {sweep.seeds_per_trial} seeds per trial"
+    largest = largest_trial(sweep)
+    if largest is not None:
+        available = available_memory_bytes()
+        text += (f"; the largest trial needs {_gib(largest[0].total)} "
+                 f"({largest[0].explanation})")
+        if available is not None:
+            text += f", {_gib(available)} available here"
+    return text
 
 
 def register_validate(p: argparse.ArgumentParser) -> None:

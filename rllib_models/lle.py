@@ -176,6 +176,59 @@ class SolveInfo:
     capped_fraction: float = 0.0
 
 
+class EarlyStopping:
+    """Algorithm 2's stopping rule for one minimisation, as a state machine (the loop of
+    ``minimize_with_early_stopping``, and one per seed in a batch of seeds,
+    ``rllib_models.seed_batch``).
+
+    Per iteration: ``before_step(L_curr)`` says whether to take the step (False once the
+    loss is not finite: stopped without stepping on it); after the step, ``after_step()``
+    counts ``L_prev - L_curr < eps`` consecutively (a rise counts too) and says whether to go
+    on (False once the count reaches ``patience``). ``done`` and ``info()`` report.
+    """
+
+    def __init__(self, *, eps: float, patience: int = 5, initial_loss: float | None = None):
+        self.eps, self.patience = eps, patience
+        self.prev = initial_loss
+        self.first = math.nan
+        self.loss = math.nan if initial_loss is None else float(initial_loss)
+        self.count = 0
+        self.steps = 0
+        self.stop_reason: str | None = None
+        self._curr = math.nan
+
+    @property
+    def done(self) -> bool:
+        return self.stop_reason is not None
+
+    def before_step(self, curr: float) -> bool:
+        if self.steps == 0:
+            self.first = curr
+        self._curr = curr
+        if not math.isfinite(curr):
+            self.stop_reason = "nonfinite"
+            self.loss = curr
+            return False
+        return True
+
+    def after_step(self) -> bool:
+        curr = self._curr
+        self.steps += 1
+        self.loss = curr
+        if self.prev is not None and self.prev - curr < self.eps:
+            self.count += 1
+        else:
+            self.count = 0
+        self.prev = curr
+        if self.count >= self.patience:
+            self.stop_reason = "patience"
+            return False
+        return True
+
+    def info(self) -> SolveInfo:
+        return SolveInfo(self.steps, self.loss, self.first, self.stop_reason or "max_steps")
+
+
 def minimize_with_early_stopping(
     loss_fn: Callable[[], Tensor],
     step_fn: Callable[[Tensor], None],
@@ -189,7 +242,7 @@ def minimize_with_early_stopping(
 
     Each iteration computes L_curr = loss_fn(), calls step_fn(L_curr) (which does backward +
     optimizer step), counts ``L_prev - L_curr < eps`` consecutively (a rise counts too), and
-    stops once the count reaches ``patience`` or after ``max_steps`` steps.
+    stops once the count reaches ``patience`` or after ``max_steps`` steps (``EarlyStopping``).
 
     Algorithm 2 evaluates L_prev once before the loop; nothing changes between that and the
     first L_curr, so its first comparison is always "no improvement" (0 < eps). By default we
@@ -198,29 +251,16 @@ def minimize_with_early_stopping(
     to reproduce the paper literally. A non-finite loss stops the loop before step_fn sees it,
     so a NaN never reaches the optimizer.
     """
-    prev = initial_loss
-    first = math.nan
-    count = 0
-    loss = math.nan if initial_loss is None else float(initial_loss)
-    steps = 0
+    rule = EarlyStopping(eps=eps, patience=patience, initial_loss=initial_loss)
     for _ in range(max_steps):
         loss_t = loss_fn()
-        curr = float(loss_t.detach())  # one host sync per iteration: the stopping test needs it
-        if steps == 0:
-            first = curr
-        if not math.isfinite(curr):
-            return SolveInfo(steps, curr, first, "nonfinite")
+        # One host sync per iteration: the stopping test needs it.
+        if not rule.before_step(float(loss_t.detach())):
+            break
         step_fn(loss_t)
-        steps += 1
-        loss = curr
-        if prev is not None and prev - curr < eps:
-            count += 1
-        else:
-            count = 0
-        prev = curr
-        if count >= patience:
-            return SolveInfo(steps, loss, first, "patience")
-    return SolveInfo(steps, loss, first, "max_steps")
+        if not rule.after_step():
+            break
+    return rule.info()
 
 
 def sum_zero_projector(valid: Tensor) -> Tensor:

@@ -79,6 +79,13 @@ class TransitionRingBuffer:
     def nbytes(self) -> int:
         return sum(getattr(self, name).nbytes for name in self._ARRAYS)
 
+    def new_episode_id(self) -> int:
+        """A fresh buffer-local episode id (for writers that track episodes themselves, as
+        the batched-seed env loop ``rllib_models.seed_batch.vector_env`` does)."""
+        eid = self._next_episode_id
+        self._next_episode_id += 1
+        return eid
+
     def _episode_id(self, uuid: str, done: bool) -> int:
         eid = self._episode_id_of.get(uuid)
         if eid is None:

@@ -52,6 +52,45 @@ _SAC_COLUMNS = (Columns.OBS, Columns.ACTIONS, Columns.REWARDS, Columns.NEXT_OBS,
                 Columns.TERMINATEDS)
 
 
+def target_entropy_of(module: SACBackboneRLModule, config) -> float:
+    """The entropy target: -|A| for None or "auto", else the configured value."""
+    if config.target_entropy in (None, "auto"):
+        return -float(module.action_dim)
+    return float(config.target_entropy)
+
+
+def optimizer_groups(module: SACBackboneRLModule, config) -> list[tuple[str, list, float]]:
+    """(name, parameters, learning rate) of each optimizer of the backbone's update: the
+    critic (representation, Q heads and an auxiliary loss's networks unless it has its own
+    rate), the actor head, log(alpha), an auxiliary loss's own, and SAC-LLE's "lle" (the LLE
+    encoder and decoder A at lr_z). The RLlib learner registers these; the batched-seed
+    learner (``rllib_models.seed_batch``) stacks them, so the split is defined once."""
+    groups = [
+        ("critic", module.critic_parameters(), config.critic_lr),
+        ("actor", module.actor_parameters(), config.actor_lr),
+        ("alpha", [module.log_alpha], config.alpha_lr),
+    ]
+    auxiliary = getattr(module, "auxiliary", None)
+    if auxiliary is not None and auxiliary.lr is not None and module.auxiliary_parameters():
+        groups.append(("auxiliary", module.auxiliary_parameters(), auxiliary.lr))
+    if getattr(config, "lle", None) and hasattr(module, "lle_parameters"):
+        groups.append(("lle", module.lle_parameters(), config.lle["lr_z"]))
+    return groups
+
+
+def sac_hyperparameters(module: SACBackboneRLModule, config) -> SACHyperparameters:
+    """The update's settings of ``config`` (a ``BackboneSACConfig``) for ``module``."""
+    lle = getattr(config, "lle", None)
+    return SACHyperparameters(
+        gamma=config.gamma, tau=config.tau, policy_frequency=config.policy_frequency,
+        target_network_frequency=config.target_network_frequency,
+        target_entropy=target_entropy_of(module, config),
+        autotune_alpha=config.autotune_alpha,
+        auxiliary_weight=config.auxiliary_weight,
+        lambda_rec=lle["lambda_rec"] if lle else 0.0,
+    )
+
+
 class BackboneSACLearner(SACTorchLearner):
     def build(self) -> None:
         super().build()
@@ -72,15 +111,7 @@ class BackboneSACLearner(SACTorchLearner):
 
     def configure_optimizers_for_module(self, module_id: ModuleID, config=None) -> None:
         module: SACBackboneRLModule = self._module[module_id].unwrapped()
-        optimizers = [
-            ("critic", module.critic_parameters(), config.critic_lr),
-            ("actor", module.actor_parameters(), config.actor_lr),
-            ("alpha", [module.log_alpha], config.alpha_lr),
-        ]
-        auxiliary = getattr(module, "auxiliary", None)
-        if auxiliary is not None and auxiliary.lr is not None and module.auxiliary_parameters():
-            optimizers.append(("auxiliary", module.auxiliary_parameters(), auxiliary.lr))
-        for name, params, lr in optimizers:
+        for name, params, lr in optimizer_groups(module, config):
             self.register_optimizer(
                 module_id=module_id,
                 optimizer_name=name,
@@ -88,11 +119,6 @@ class BackboneSACLearner(SACTorchLearner):
                 params=params,
                 lr_or_lr_schedule=lr,
             )
-
-    def _target_entropy(self, module: SACBackboneRLModule, config) -> float:
-        if config.target_entropy in (None, "auto"):
-            return -float(module.action_dim)
-        return float(config.target_entropy)
 
     def _update(self, batch: dict[str, Any], **kwargs) -> tuple[dict, dict, dict]:
         loss_per_module = {}
@@ -130,13 +156,7 @@ class BackboneSACLearner(SACTorchLearner):
         return stats["critic_loss"]
 
     def _update_hyperparameters(self, module: SACBackboneRLModule, config) -> SACHyperparameters:
-        return SACHyperparameters(
-            gamma=config.gamma, tau=config.tau, policy_frequency=config.policy_frequency,
-            target_network_frequency=config.target_network_frequency,
-            target_entropy=self._target_entropy(module, config),
-            autotune_alpha=config.autotune_alpha,
-            auxiliary_weight=config.auxiliary_weight,
-        )
+        return sac_hyperparameters(module, config)
 
     def _update_optimizers(self, module_id: ModuleID, module: SACBackboneRLModule) -> SACOptimizers:
         names = self.get_optimizers_for_module(module_id)

@@ -1,7 +1,8 @@
 """The SAC-LLE learner: the backbone's SAC step plus the LLE objectives (Algorithms 1-2).
 
-* Its own optimizer ("lle", Adam at lr_z) over the LLE encoder and the decoder A only,
-  registered with RLlib so its state is checkpointed with the learner.
+* Its own optimizer ("lle", Adam at lr_z) over the LLE encoder and the decoder A only
+  (``rllib_models.sac_learner.optimizer_groups``), registered with RLlib so its state is
+  checkpointed with the learner.
 * Per SAC update (Algorithm 1, line "update z_LLE with eq. 3"): one L_rec step on the
   minibatch's states, taken with the critic step (one LLE-encoder forward, one backward over
   disjoint parameter sets: ``rllib_models.sac_update``); the joint variant, whose encoder
@@ -15,7 +16,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Any
 
@@ -35,7 +35,7 @@ from rllib_models.lle_connector import (
 )
 from rllib_models.lle_update import lle_embedding_update, lle_reconstruction_step
 from rllib_models.sac_learner import BackboneSACLearner
-from rllib_models.sac_update import SACHyperparameters, SACOptimizers, make_adam
+from rllib_models.sac_update import SACOptimizers
 from rllib_models.sac_lle_module import SACLLERLModule
 
 
@@ -48,22 +48,6 @@ class SACLLELearner(BackboneSACLearner):
             raise ValueError("SACLLELearner needs exactly one AddLLENeighbourColumns piece "
                              "in its learner connector (see BackboneSACConfig)")
         self._lle_connector = pieces[0]
-
-    def configure_optimizers_for_module(self, module_id: ModuleID, config=None) -> None:
-        super().configure_optimizers_for_module(module_id, config)
-        module: SACLLERLModule = self._module[module_id].unwrapped()
-        params = module.lle_parameters()
-        self.register_optimizer(
-            module_id=module_id,
-            optimizer_name="lle",
-            optimizer=make_adam(params, config.lle["lr_z"]),
-            params=params,
-            lr_or_lr_schedule=config.lle["lr_z"],
-        )
-
-    def _update_hyperparameters(self, module: SACLLERLModule, config) -> SACHyperparameters:
-        return dataclasses.replace(super()._update_hyperparameters(module, config),
-                                   lambda_rec=config.lle["lambda_rec"])
 
     def _update_optimizers(self, module_id: ModuleID, module: SACLLERLModule) -> SACOptimizers:
         optimizers = super()._update_optimizers(module_id, module)

@@ -24,18 +24,21 @@ def bounded_log_std(raw_log_std: torch.Tensor) -> torch.Tensor:
 
 
 def squashed_gaussian_sample(
-    mean: torch.Tensor, log_std: torch.Tensor
+    mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Reparameterised tanh-Gaussian sample.
 
     Args:
         mean, log_std: [B, A] pre-squash Gaussian parameters.
+        noise: [B, A] standard-normal draws, or None to draw them here. Passing them lets a
+            caller take them from its own generator (one per seed in a batch of seeds,
+            ``rllib_models.seed_batch``), so a seed's samples do not depend on its batch.
     Returns:
         action [B, A] in (-1, 1) and its log-probability [B], with the tanh Jacobian
         log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) in its stable form.
     """
     std = log_std.exp()
-    u = mean + std * torch.randn_like(mean)
+    u = mean + std * (torch.randn_like(mean) if noise is None else noise)
     gaussian_logp = (-0.5 * ((u - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     log_det_jacobian = (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
     return torch.tanh(u), gaussian_logp - log_det_jacobian

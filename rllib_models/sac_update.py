@@ -104,18 +104,20 @@ def critic_objective(
     gamma: float,
     auxiliary_weight: float,
     lambda_rec: float,
+    next_noise: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, dict[str, torch.Tensor]]:
     """The critic step's losses, a pure tensor function (no host syncs, no optimizer).
 
     Returns the critic loss (twin MSE plus a method's weighted auxiliary loss) [scalar],
     lambda_rec * L_rec (eq. 3) on the module's separately trained representation, or None
     (lambda_rec 0, or the module has none), the features f(s) [B, F] with gradients, and
-    detached statistics. The TD target is computed without gradients.
+    detached statistics. The TD target is computed without gradients; a' ~ pi(.|s') uses
+    ``next_noise`` [B, A] (standard normal) if given, else fresh draws.
     """
     with torch.no_grad():
         next_features, next_target_features = module.next_features(next_obs)
         next_mean, next_log_std = module.policy(next_features)
-        next_actions, next_logp = squashed_gaussian_sample(next_mean, next_log_std)
+        next_actions, next_logp = squashed_gaussian_sample(next_mean, next_log_std, next_noise)
         target = soft_td_target(
             rewards, terminateds, module.target_q_min_from_features(next_target_features,
                                                                     next_actions),
@@ -160,12 +162,13 @@ def _check_installed_loss(module, stats: dict[str, torch.Tensor]) -> None:
 
 
 def actor_objective(
-    module, features: torch.Tensor, alpha: torch.Tensor
+    module, features: torch.Tensor, alpha: torch.Tensor, noise: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The actor loss on detached features [B, F] and log pi of the sampled actions [B]
-    (pure; the caller freezes the Q heads so gradients reach the actor only)."""
+    (pure; the caller freezes the Q heads so gradients reach the actor only); the actions
+    use ``noise`` [B, A] (standard normal) if given, else fresh draws."""
     mean, log_std = module.policy(features)
-    pi_actions, logp = squashed_gaussian_sample(mean, log_std)
+    pi_actions, logp = squashed_gaussian_sample(mean, log_std, noise)
     q1_pi, q2_pi = module.q_values_of_actions(features, pi_actions)
     return actor_loss(logp, torch.min(q1_pi, q2_pi), alpha), logp
 
@@ -200,17 +203,28 @@ def sac_update(
     next_obs: torch.Tensor,
     terminateds: torch.Tensor,
     objectives: Objectives = EAGER,
+    generator: torch.Generator | None = None,
 ) -> dict[str, torch.Tensor]:
     """One SAC update on one minibatch (obs/next_obs [B, D], actions [B, A] in [-1, 1],
     rewards/terminateds [B]). Returns detached scalar statistics; an empty dict if the
     step was skipped because the critic loss was not finite (NaN rewards, exploded
     targets), in which case nothing was written to the weights or the Adam moments. A
-    non-finite L_rec term alone skips only the LLE optimizer's step."""
+    non-finite L_rec term alone skips only the LLE optimizer's step.
+
+    The policy's samples draw their noise from ``generator`` if given (the critic step's
+    a' first, then one draw per actor step: the order ``rllib_models.seed_batch`` draws a
+    seed's noise in), else from torch's global generator."""
     alpha = module.log_alpha.detach().exp()
     lambda_rec = hp.lambda_rec if optimizers.lle is not None else 0.0
+
+    def noise() -> torch.Tensor | None:
+        if generator is None:
+            return None
+        return torch.randn(actions.shape, generator=generator, device=actions.device)
+
     loss, rec, features, stats = objectives.critic(
         module, obs, actions, rewards, next_obs, terminateds, alpha, hp.gamma,
-        hp.auxiliary_weight, lambda_rec)
+        hp.auxiliary_weight, lambda_rec, noise())
     # One host sync for both checks: a NaN must never reach the weights or Adam's moments.
     finite = torch.isfinite(torch.stack([loss, rec]) if rec is not None else loss).tolist()
     finite = finite if isinstance(finite, list) else [finite]
@@ -251,7 +265,7 @@ def sac_update(
             # Gradients reach the actor through the actions only.
             for p in q_head_params:
                 p.requires_grad_(False)
-            loss_pi, logp = objectives.actor(module, features, alpha)
+            loss_pi, logp = objectives.actor(module, features, alpha, noise())
             for p in q_head_params:
                 p.requires_grad_(True)
             optimizers.actor.zero_grad(set_to_none=True)

@@ -99,10 +99,11 @@ def test_every_shipped_config_validates():
          "valid integer"),
         ("env: NotAnEnv-v0\nmethod: sac\nstop: {env_steps: 6000}\n", "env.name",
          "known environments: "),
-        # Built-in and installed names (the test install adds the example's sac_inverse*).
+        # Built-in and installed names (the test install adds the example's sac_inverse*
+        # and the tests' plugin's host_sync_loss).
         ("env: Pendulum-v1\nmethod: sac_magic\nstop: {env_steps: 6000}\n", "method",
-         "unknown method 'sac_magic'; allowed: concat, mlp_fusion, no_regularizer, sac, "
-         "sac_dbc, "),
+         "unknown method 'sac_magic'; allowed: concat, host_sync_loss, mlp_fusion, "
+         "no_regularizer, sac, sac_dbc, "),
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: -5}\n", "stop.env_steps",
          "greater than 0"),
         ("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: 6000}\n"

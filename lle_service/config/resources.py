@@ -92,6 +92,34 @@ def trial_memory(experiment: Experiment, *, own_process: bool) -> TrialMemory | 
                        sac.buffer_size)
 
 
+def largest_trial(sweep: Sweep) -> tuple[TrialMemory, dict[str, Any]] | None:
+    """The memory of the sweep's largest trial and its grid point (None: no dims known).
+    A sampled buffer or env-runner count is as large as its upper bound at most; a batched
+    trial holds one buffer per seed (its seeds' experiments differ in the seed alone)."""
+    largest: tuple[TrialMemory, dict[str, Any]] | None = None
+    per_trial = max(len(experiments) for _, experiments in sweep.trial_points())
+    candidates = [(point, experiments[0], len(experiments))
+                  for point, experiments in sweep.trial_points()] + [
+        ({"search": label}, e, per_trial) for label, e in sweep.bound_points()]
+    for point, experiment, seeds in candidates:
+        need = batch_memory(experiment, seeds) if sweep.batched else trial_memory(
+            experiment, own_process=True)
+        if need is not None and (largest is None or need.total > largest[0].total):
+            largest = (need, point)
+    return largest
+
+
+def batch_memory(experiment: Experiment, seeds: int) -> TrialMemory | None:
+    """The memory of a batched trial of ``seeds`` seeds of ``experiment``: one replay buffer
+    per seed and the trial's own process (a batch has no env runners)."""
+    one = trial_memory(experiment, own_process=False)
+    if one is None:
+        return None
+    return TrialMemory(seeds * one.total + PROCESS_BYTES, "sac.buffer_size",
+                       f"{seeds} seed(s) x {one.explanation} + 1 process x "
+                       f"{_gib(PROCESS_BYTES)}", one.got)
+
+
 def _gib(n: int) -> str:
     return f"{n / GIB:,.1f} GiB"
 
@@ -116,14 +144,7 @@ def check_memory(
             return []
         return [f"{where(source, line_of(lines, tuple(need.field.split('.'))))}: {need.field}: "
                 f"the run needs {_gib(need.total)}: {need.explanation}, {here} (got {need.got})"]
-    largest: tuple[TrialMemory, dict[str, Any]] | None = None
-    # A sampled buffer or env-runner count is as large as its upper bound at most.
-    candidates = [(point, e) for point, e in config.grid_points()] + [
-        ({"search": label}, e) for label, e in config.bound_points()]
-    for point, experiment in candidates:
-        need = trial_memory(experiment, own_process=True)
-        if need is not None and (largest is None or need.total > largest[0].total):
-            largest = (need, point)
+    largest = largest_trial(config)
     if largest is None:
         return []
     need, point = largest

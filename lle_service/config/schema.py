@@ -61,7 +61,8 @@ MAX_PROCESSES = 1_024  # env runners, envs per runner, threads
 MAX_EPISODES = 10_000  # evaluation episodes, averaging windows
 MAX_ITERATIONS = 1_000_000  # inner-loop iteration limits and update periods
 #: A seed as numpy's and gymnasium's seeding takes it: an int (never a bool or a float).
-Seed = Annotated[int, Field(strict=True, ge=0, le=2**32 - 1)]
+MAX_SEED = 2**32 - 1
+Seed = Annotated[int, Field(strict=True, ge=0, le=MAX_SEED)]
 def _non_finite_path(value: Any, path: str = "") -> tuple[str, float] | None:
     """The path and value of the first non-finite float inside ``value`` (nested dicts and
     lists)."""

@@ -48,6 +48,12 @@ from lle_service.config.schema import (
     StrictModel,
 )
 from lle_service.config.search import SweepScheduler, SweepSearch
+from lle_service.config.seed_batches import (
+    MAX_SEEDS_PER_TRIAL,
+    SEEDS_AXIS,
+    pack_seeds,
+    seed_batch_problems,
+)
 
 #: Default of ``Sweep.max_trials`` (the paper's largest grid has 720 trials).
 DEFAULT_MAX_TRIALS = 5_000
@@ -287,9 +293,19 @@ class Sweep(StrictModel):
         None, description="Early stopping on the evaluation return against env steps "
         "(config.search): asha or median. Null: every trial runs its stop.env_steps.",
     )
+    seeds_per_trial: PositiveInt = Field(
+        1, le=MAX_SEEDS_PER_TRIAL,
+        description="Seeds of the grid's seed axis trained by one trial as one batched "
+        "computation (stacked parameters, one vmapped update; each seed still its own "
+        "MLflow run and checkpoint), packed in the axis's order, the last trial taking the "
+        "remainder. 1 (default): a trial per seed. Needs a seed axis, sac.num_env_runners "
+        "0, sac.num_envs_per_env_runner 1 and sac.compile false. A scheduler's decision "
+        "stops all of a trial's seeds; a searcher is told their mean. At most 256.",
+    )
 
     _points: list[tuple[dict[str, Any], Experiment]] | None = PrivateAttr(None)
     _bounds: list[tuple[str, Experiment]] | None = PrivateAttr(None)
+    _trials: list[tuple[dict[str, Any], list[Experiment]]] | None = PrivateAttr(None)
 
     @field_validator("base", mode="before")
     @classmethod
@@ -347,6 +363,8 @@ class Sweep(StrictModel):
             bounds: list[tuple[str, Experiment]] = []
             if not errors:
                 bounds, errors = check_search(self, points, source=source, lines=lines)
+            if not errors and self.seeds_per_trial > 1:
+                errors = check_seed_batches(self, points, source=source, lines=lines)
             if errors:
                 raise ConfigError(errors)
             self._points, self._bounds = points, bounds
@@ -364,9 +382,24 @@ class Sweep(StrictModel):
         return self.search.num_samples if self.search else 1
 
     @property
+    def batched(self) -> bool:
+        """Whether a trial trains several seeds (``seeds_per_trial`` > 1)."""
+        return self.seeds_per_trial > 1
+
+    def trial_points(self) -> list[tuple[dict[str, Any], list[Experiment]]]:
+        """Every trial of the grid (before sampling): its point and its experiments (one;
+        or, batched, one per seed of its ``seeds``)."""
+        if self._trials is None:
+            points = self.grid_points()
+            self._trials = (pack_seeds(points, self.seeds_per_trial) if self.batched else
+                            [(point, [experiment]) for point, experiment in points])
+        return list(self._trials)
+
+    @property
     def num_trials(self) -> int:
-        """Grid points x sampled configurations."""
-        return len(self.grid_points()) * self.num_samples
+        """Trials of the grid (grid points, or batches of their seeds) x sampled
+        configurations."""
+        return len(self.trial_points()) * self.num_samples
 
     def expand(self) -> list[Experiment]:
         """Every experiment of the grid, validated (raises ConfigError listing all)."""
@@ -410,6 +443,42 @@ def _kind(value: Any) -> str:
 
 
 VARIANTS_AXIS = "variants"
+
+
+def check_seed_batches(sweep: Sweep, points: list[tuple[dict[str, Any], Experiment]], *,
+                       source: str = "<sweep>", lines: dict[tuple, int] | None = None
+                       ) -> list[str]:
+    """What ``seeds_per_trial`` > 1 needs: a seed axis to pack, and experiments a batch of
+    seeds can run (``seed_batch_problems``); one line per problem."""
+    if sweep.grid.seed is None:
+        field = ("seeds_per_trial",)
+        return [f"{where(source, line_of(lines, field))}: seeds_per_trial: "
+                f"{sweep.seeds_per_trial} packs the grid's seed axis, but the grid has none "
+                "(add grid.seed, or set seeds_per_trial: 1)"]
+    errors, seen = [], set()
+    for _, experiment in points:
+        for path, message in seed_batch_problems(experiment):
+            if path in seen:
+                continue
+            seen.add(path)
+            field = ("base", *path.split("."))
+            errors.append(f"{where(source, line_of(lines, field))}: {'.'.join(field)}: "
+                          f"{message} (seeds_per_trial: {sweep.seeds_per_trial})")
+    return errors
+
+
+def trial_axes(sweep: Sweep) -> list[tuple[str, list[Any]]]:
+    """The axes of the sweep's Tune trials: ``sweep_axes``, with a batched sweep's seed axis
+    replaced by ``seeds``, whose values are the seed batches (lists)."""
+    axes = sweep_axes(sweep)
+    if not sweep.batched:
+        return axes
+    batches: list[list[int]] = []
+    for point, _ in sweep.trial_points():
+        if point[SEEDS_AXIS] not in batches:
+            batches.append(point[SEEDS_AXIS])
+    return [(SEEDS_AXIS, batches) if path == "seed" else (path, values)
+            for path, values in axes]
 
 
 def sweep_axes(sweep: Sweep) -> list[tuple[str, list[Any]]]:

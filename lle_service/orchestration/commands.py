@@ -46,25 +46,30 @@ def run_train(args: argparse.Namespace) -> int:
             config = apply_overrides(config, args.set)
         if args.no_tracking:
             config.tracking.enabled = False
+        seeds = _seeds_argument(args.seeds, config) if args.seeds is not None else None
     except ConfigError as err:
         return print_config_errors(err.errors)
     from lle_service.orchestration.signals import Interrupted
     from lle_service.orchestration.training import train
     from lle_service.tracking import TrackingError
     from rllib_models.aux_losses import AuxiliaryLossError
+    from rllib_models.seed_batch.update import SeedBatchError
 
+    progress = None if args.quiet else (lambda line: print(line, flush=True))
     try:
-        result = train(
-            config,
-            tracking_uri=args.tracking_uri,
-            ray_address=args.address,
-            progress=None if args.quiet else (lambda line: print(line, flush=True)),
-        )
+        if seeds is not None:
+            from lle_service.orchestration.seed_batch import train_seeds
+
+            results = train_seeds(config, seeds, tracking_uri=args.tracking_uri,
+                                  progress=progress)
+        else:
+            results = [train(config, tracking_uri=args.tracking_uri, ray_address=args.address,
+                             progress=progress)]
     except ConfigError as err:  # found once the experiment's code is imported (a plugin's)
         return print_config_errors(err.errors)
     except TrackingError as err:
         return print_config_errors([f"error: {err}"])
-    except AuxiliaryLossError as err:  # the run is FAILED in MLflow, with this line
+    except (AuxiliaryLossError, SeedBatchError) as err:  # FAILED in MLflow, with this line
         print(f"error: {err}", file=sys.stderr)
         return 1
     except Interrupted as stop:
@@ -72,7 +77,8 @@ def run_train(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:  # before the stop handlers were installed: nothing started
         print("train interrupted by SIGINT before training started", file=sys.stderr)
         return 130
-    summary = {
+    summaries = [{
+        **({"seed": seed} if seeds is not None else {}),
         "run_id": result.run_id,
         "env_steps": result.env_steps,
         "updates": result.num_updates,
@@ -81,9 +87,25 @@ def run_train(args: argparse.Namespace) -> int:
         "final_eval_return": result.final_eval_return,
         "checkpoint": result.checkpoint,
         "mlflow_ui": result.mlflow_ui,
-    }
-    print(json.dumps(summary, indent=2))
+    } for seed, result in zip(seeds or [config.seed], results)]
+    # One seed: its summary; --seeds: one summary per seed, in their order.
+    print(json.dumps(summaries if seeds is not None else summaries[0], indent=2))
     return 0
+
+
+def _seeds_argument(text: str, experiment) -> list[int]:
+    """``--seeds``: the seeds, checked with what a batch of seeds needs (ConfigError)."""
+    from lle_service.config import ConfigError
+    from lle_service.config.seed_batches import parse_seed_list, seed_batch_problems
+
+    try:
+        seeds = parse_seed_list(text)
+    except ValueError as err:
+        raise ConfigError([f"--seeds: {err}"]) from None
+    problems = seed_batch_problems(experiment)
+    if problems:
+        raise ConfigError([f"{field}: {message} (--seeds)" for field, message in problems])
+    return seeds
 
 
 def register_train(p: argparse.ArgumentParser) -> None:
@@ -97,6 +119,10 @@ def register_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                    help="override a config value, e.g. --set stop.env_steps=2000 "
                         "(repeatable; values are parsed as YAML)")
+    p.add_argument("--seeds", default=None, metavar="SEEDS",
+                   help="train these seeds (0,1,2 or 0-9) as one batched computation in this "
+                        "process instead of the file's seed: one MLflow run and checkpoint "
+                        "per seed (docs/experiments.md, 'Seeds per trial')")
     p.add_argument("--no-tracking", action="store_true", help="do not log to MLflow")
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress lines")
     p.set_defaults(func=run_train)

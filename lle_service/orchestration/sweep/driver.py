@@ -17,6 +17,7 @@ from lle_service.config import (
     Sweep,
     sweep_axes,
 )
+from lle_service.config.sweep import trial_axes
 from lle_service.orchestration.sweep.mlflow_status import status_callback
 from lle_service.orchestration.sweep.specs import (
     specs_digest,
@@ -183,7 +184,7 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
                                scheduler=sweep.scheduler.type if sweep.scheduler else None)
     stopper = stop_callback(stop, root, sweep_id)
     reporter = trial_table_reporter()
-    axes = sweep_axes(sweep)
+    axes = trial_axes(sweep)
     # The sweep's metadata reaches the trials through tune.with_parameters (the object
     # store), not the param space: each trial's params.json then holds the grid point
     # alone (readable), and a resumed sweep rebuilds the same
@@ -255,7 +256,10 @@ def _run(sweep: Sweep, specs: list[dict[str, Any]], digest: str, root: str, swee
         status = callback.statuses.get(trial_id) or ("ERROR" if result.error else "TERMINATED")
         trials.append({
             "trial": label, "trial_id": trial_id, "status": status,
-            "mlflow_run_id": metrics.get("mlflow_run_id"),
+            # A batched trial (seeds_per_trial > 1) has a run per seed.
+            **({"mlflow_run_ids": metrics["mlflow_run_ids"].split(",")}
+               if metrics.get("mlflow_run_ids") else
+               {"mlflow_run_id": metrics.get("mlflow_run_id")}),
             "env_steps": metrics.get("timesteps_total"),
             "train_return": _finite(metrics.get("episode_reward_mean")),
             "eval_return": _finite(metrics.get("eval_return")),

@@ -27,6 +27,8 @@ from ray.tune.search import BasicVariantGenerator, Repeater, Searcher
 from ray.tune.search.repeater import TRIAL_INDEX
 
 from lle_service.config import Distribution, Sweep, SweepSearch
+from lle_service.config.seed_batches import SEEDS_AXIS
+from lle_service.config.sweep import trial_axes
 
 
 def tune_domain(dist: Distribution) -> Any:
@@ -75,13 +77,20 @@ class GroupedSearch(Searcher):
     the suggested values; the group with the fewest trials handed out goes next, so every
     group advances at the same pace. The metric a trial reports last (a completed trial:
     its final evaluation; an early-stopped one: its value where it was stopped) is what its
-    group's searcher is told."""
+    group's searcher is told. In a batched sweep the repeated values are the trials' seed
+    batches (``seed_key`` "seeds"): each trial reports its seeds' mean, and the study is
+    told the mean of its batches' means (the seeds' mean when the batches are equal)."""
 
-    def __init__(self, groups: list[dict[str, Any]], seeds: list[int] | None,
-                 searchers: list[Searcher], num_samples: int, metric: str, mode: str):
+    #: The trial config's key of the repeated value (class default: state saved before it).
+    seed_key = "seed"
+
+    def __init__(self, groups: list[dict[str, Any]], seeds: list[Any] | None,
+                 searchers: list[Searcher], num_samples: int, metric: str, mode: str,
+                 seed_key: str = "seed"):
         super().__init__(metric=metric, mode=mode)
         self.groups = groups
         self.seeds = seeds
+        self.seed_key = seed_key
         repeat = len(seeds) if seeds else 1
         self.searchers = [Repeater(s, repeat=repeat, set_index=True) for s in searchers]
         self.per_group = num_samples * repeat
@@ -100,7 +109,7 @@ class GroupedSearch(Searcher):
             index = config.pop(TRIAL_INDEX)
             self.handed_out[g] += 1
             self.group_of[trial_id] = g
-            seed = {"seed": self.seeds[index]} if self.seeds else {}
+            seed = {self.seed_key: self.seeds[index]} if self.seeds else {}
             return {**self.groups[g], **seed, **config}
         if all(n >= self.per_group for n in self.handed_out):
             return Searcher.FINISHED
@@ -150,22 +159,23 @@ def optuna_search(sweep: Sweep, axes: list[str]) -> GroupedSearch:
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # a line per study otherwise
     search = sweep.search
+    seed_key = SEEDS_AXIS if SEEDS_AXIS in axes else "seed"
     groups: list[dict[str, Any]] = []
     seen: set[str] = set()
-    for point, _ in sweep.grid_points():
-        group = {k: v for k, v in point.items() if k != "seed"}
+    for point, _ in sweep.trial_points():
+        group = {k: v for k, v in point.items() if k != seed_key}
         key = repr(sorted(group.items(), key=lambda kv: kv[0]))
         if key not in seen:
             seen.add(key)
             groups.append(group)
-    seeds = list(sweep.grid.seed) if "seed" in axes else None
+    seeds = dict(trial_axes(sweep)).get(seed_key) if seed_key in axes else None
     space = OptunaSearch.convert_search_space(tune_space(search))
     # The same seed in every group: the studies' first (random) suggestions coincide, so
     # the methods of a group start from the same configurations.
     searchers = [OptunaSearch(space=space, metric=search.metric, mode=search.mode,
                               seed=search.seed) for _ in groups]
     return GroupedSearch(groups, seeds, searchers, search.num_samples, search.metric,
-                         search.mode)
+                         search.mode, seed_key=seed_key)
 
 
 @dataclass

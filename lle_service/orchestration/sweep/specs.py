@@ -19,6 +19,7 @@ from lle_service.config import (
     Sweep,
     apply_grid_point,
 )
+from lle_service.config.seed_batches import SEEDS_AXIS
 
 logger = logging.getLogger(__name__)
 
@@ -29,11 +30,17 @@ def _short(value: Any) -> str:
 
 
 def point_label(experiment: Experiment, point: dict[str, Any]) -> str:
-    """The run name ``env-method-s<seed>`` plus ``path=value`` of the hyperparameter axes
-    and sampled paths (and of each override of a ``variants`` value)."""
-    label = experiment.run_name
+    """The run name ``env-method-s<seed>`` (a batch: ``env-method-s0..9``) plus
+    ``path=value`` of the hyperparameter axes and sampled paths (and of each override of a
+    ``variants`` value)."""
+    if SEEDS_AXIS in point:
+        from lle_service.orchestration.seed_batch import seed_label
+
+        label = seed_label(experiment, point[SEEDS_AXIS])
+    else:
+        label = experiment.run_name
     for path, value in point.items():
-        if path in ("env", "method", "seed"):
+        if path in ("env", "method", "seed", SEEDS_AXIS):
             continue
         items = value.items() if path == VARIANTS_AXIS else [(path, value)]
         label += "".join(f"-{p}={_short(v)}" for p, v in items)
@@ -60,9 +67,24 @@ def point_experiment(name: str, base: dict[str, Any], point: dict[str, Any],
     return _tracked(name, Experiment.model_validate(data), point)
 
 
-#: This process's validated trials: key of (sweep name, base JSON, grid point) -> (label,
-#: experiment), filled by ``trial_specs`` from the sweep's expansion.
-_VALIDATED: dict[str, tuple[str, Experiment]] = {}
+def point_experiments(name: str, base: dict[str, Any], point: dict[str, Any],
+                      method_options: dict[str, dict[str, Any]] | None = None
+                      ) -> tuple[str, list[Experiment]]:
+    """A trial's label and experiments: one for a grid point; for a batched trial (its
+    point has ``seeds``), one per seed, each tracked under its own run name (the grid
+    point's label with that seed), and the batch's label."""
+    if SEEDS_AXIS not in point:
+        label, experiment = point_experiment(name, base, point, method_options)
+        return label, [experiment]
+    rest = {k: v for k, v in point.items() if k != SEEDS_AXIS}
+    experiments = [point_experiment(name, base, {**rest, "seed": seed}, method_options)[1]
+                   for seed in point[SEEDS_AXIS]]
+    return point_label(experiments[0], point), experiments
+
+
+#: This process's validated trials: key of (sweep name, base JSON, trial point) -> (label,
+#: experiments), filled by ``trial_specs`` from the sweep's expansion.
+_VALIDATED: dict[str, tuple[str, list[Experiment]]] = {}
 
 
 def _trial_key(name: str, base_json: str, point: dict[str, Any]) -> str:
@@ -70,15 +92,22 @@ def _trial_key(name: str, base_json: str, point: dict[str, Any]) -> str:
 
 
 def trial_specs(sweep: Sweep) -> list[dict[str, Any]]:
-    """Every grid point as ``{"label", "point", "experiment"}`` (experiment as JSON data),
-    from the sweep's expansion (``Sweep.grid_points``: validated once, at load time)."""
+    """Every trial as ``{"label", "point", "experiment"}`` (experiment as JSON data; a
+    batched trial's first seed's, and ``experiments``, one per seed), from the sweep's
+    expansion (``Sweep.trial_points``: validated once, at load time)."""
     base_json = json.dumps(sweep.base)  # as the driver passes it to the trials
     specs = []
-    for point, experiment in sweep.grid_points():
-        label, tracked = _tracked(sweep.name, experiment, point)
+    for point, experiments in sweep.trial_points():
+        rest = {k: v for k, v in point.items() if k != SEEDS_AXIS}
+        tracked = [_tracked(sweep.name, e, {**rest, "seed": e.seed} if sweep.batched
+                            else point)[1] for e in experiments]
+        label = point_label(tracked[0], point) if sweep.batched else _tracked(
+            sweep.name, experiments[0], point)[0]
         _VALIDATED[_trial_key(sweep.name, base_json, point)] = (label, tracked)
-        specs.append({"label": label, "point": point,
-                      "experiment": tracked.model_dump(mode="json")})
+        spec = {"label": label, "point": point, "experiment": tracked[0].model_dump(mode="json")}
+        if sweep.batched:
+            spec["experiments"] = [e.model_dump(mode="json") for e in tracked]
+        specs.append(spec)
     return specs
 
 
@@ -120,21 +149,29 @@ def search_tags(config: dict[str, Any], sweep: dict[str, Any]) -> dict[str, str]
     return tags
 
 
-def trial_experiment(config: dict[str, Any], sweep: dict[str, Any]) -> tuple[str, Experiment]:
-    """A Tune trial's experiment and label: its config is the grid point (one key per axis,
-    so its params.json stays a few readable lines); ``sweep`` is the sweep's metadata (name, base as JSON, axes), passed to
-    the trials with ``tune.with_parameters`` rather than in the config."""
+def trial_experiments(config: dict[str, Any], sweep: dict[str, Any]
+                      ) -> tuple[str, list[Experiment]]:
+    """A Tune trial's label and experiments (one; a batched trial's, one per seed): its
+    config is the grid point (one key per axis, so its params.json stays a few readable
+    lines); ``sweep`` is the sweep's metadata (name, base as JSON, axes), passed to the
+    trials with ``tune.with_parameters`` rather than in the config."""
     point = {path: config[path] for path in sweep["axes"]}
     point.update(sampled_values(config, sweep))
     key = _trial_key(sweep["name"], sweep["base"], point)
     known = _VALIDATED.get(key)
     if known is not None:  # the driver: validated when the sweep was loaded (or drawn)
         return known
-    found = point_experiment(sweep["name"], json.loads(sweep["base"]), point,
-                             sweep.get("method_options"))
+    found = point_experiments(sweep["name"], json.loads(sweep["base"]), point,
+                              sweep.get("method_options"))
     if sweep.get("search"):  # Tune names, places and files a drawn trial: validate it once
         _VALIDATED[key] = found
     return found
+
+
+def trial_experiment(config: dict[str, Any], sweep: dict[str, Any]) -> tuple[str, Experiment]:
+    """A Tune trial's label and (first) experiment (``trial_experiments``)."""
+    label, experiments = trial_experiments(config, sweep)
+    return label, experiments[0]
 
 
 def trial_resources(cpus: float, gpus: float,

@@ -21,10 +21,12 @@ TRIAL_STATE_FILE = "trial_state.json"
 
 
 def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Experiment,
-               run_id: str | None, extra_tags: dict[str, str] | None = None):
+               run_id: str | None, extra_tags: dict[str, str] | None = None,
+               seed: int | None = None):
     """The trial's MLflow run: the one its checkpoint names, else one already tagged with
-    this trial (a retry before the first checkpoint), else a new one (tagged also with
-    ``extra_tags``: a sampled trial's values)."""
+    this trial (a retry before the first checkpoint; ``seed``: the run of that seed of a
+    batched trial), else a new one (tagged also with ``extra_tags``: a sampled trial's
+    values, a batch's size)."""
     from mlflow.tracking import MlflowClient
 
     from lle_service.orchestration.training import run_params, run_tags
@@ -34,9 +36,11 @@ def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Expe
         client = MlflowClient(tracking_uri=client_uri(tracking_uri))
         found = client.get_experiment_by_name(experiment.tracking.experiment)
         if found is not None:
+            same_seed = f" and tags.seed = '{int(seed)}'" if seed is not None else ""
             runs = client.search_runs(
                 [found.experiment_id],
-                filter_string=f"tags.sweep_id = '{sweep_id}' and tags.trial_id = '{trial_id}'",
+                filter_string=(f"tags.sweep_id = '{sweep_id}' and tags.trial_id = "
+                               f"'{trial_id}'{same_seed}"),
                 max_results=1,
             )
             run_id = runs[0].info.run_id if runs else None
@@ -167,6 +171,13 @@ def sweep_trainable(config: dict[str, Any], sweep: dict[str, Any]) -> None:
     report results and checkpoints to Tune."""
     import torch
     from ray import tune
+
+    from lle_service.config.seed_batches import SEEDS_AXIS
+
+    if SEEDS_AXIS in config:  # several seeds in one trial
+        from lle_service.orchestration.sweep.batched_trainable import batched_trainable
+
+        return batched_trainable(config, sweep)
 
     from lle_service.builder import build_algorithm_config, seed_everything
     from lle_service.checkpoints import write_checkpoint_files
