@@ -215,11 +215,12 @@ def test_sigkill_leaves_a_run_the_next_train_marks_failed(tmp_path):
     assert sorted(runs) == sorted([killed.info.run_id, stopped.info.run_id])
 
 
-def test_sweep_stops_cleanly_with_a_checkpoint_and_resumes_from_it(tmp_path):
+@pytest.mark.parametrize("seeds_per_trial", [1, 2])
+def test_sweep_stops_cleanly_with_a_checkpoint_and_resumes_from_it(tmp_path, seeds_per_trial):
     """SIGINT ignored, then SIGTERM to `sweep`: the running trial checkpoints its current
     state (periodic checkpoints are off: every 1,000 iterations), its run ends KILLED, exit
     143 with one line; `--resume` continues that trial from the stop checkpoint to the end
-    in the same MLflow run."""
+    in the same MLflow run. Batched (two seeds in the trial): both seeds' runs alike."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     base = {k: v for k, v in EXPERIMENT.items() if k not in ("seed", "tracking")}
     # Long enough that the trial is still training when SIGTERM comes (~4.5 s after the
@@ -227,7 +228,9 @@ def test_sweep_stops_cleanly_with_a_checkpoint_and_resumes_from_it(tmp_path):
     steps_total = 2_500
     base["stop"] = {"env_steps": steps_total}
     base["tracking"] = {"log_every_env_steps": 100}
-    sweep = {"name": "signal-sweep", "base": base, "grid": {"seed": [0]},
+    seeds = list(range(seeds_per_trial))
+    sweep = {"name": "signal-sweep", "base": base, "grid": {"seed": seeds},
+             "seeds_per_trial": seeds_per_trial,
              "checkpoint": {"every_iterations": 1000}, "max_concurrent_trials": 1}
     path = tmp_path / "sweep.yaml"
     path.write_text(yaml.safe_dump(sweep))
@@ -254,21 +257,30 @@ def test_sweep_stops_cleanly_with_a_checkpoint_and_resumes_from_it(tmp_path):
     assert cmd.finish() == 143, cmd.output()
     line = assert_one_clean_line(cmd, "sweep", "SIGTERM", since)
     assert line.startswith("sweep interrupted by SIGTERM after 1 running trial(s) saved a "
-                           "checkpoint; 1 MLflow run(s) marked KILLED"), cmd.output()
+                           f"checkpoint; {len(seeds)} MLflow run(s) marked KILLED"), cmd.output()
     assert f"lle-service sweep {path} --resume" in line
     assert_all_gone(processes)
-    (run,) = client.search_runs([experiment.experiment_id])
-    assert run.info.status == "KILLED" and run.data.tags["lle_service.stopped_by"] == "SIGTERM"
-    stopped_at = max(m.step for m in client.get_metric_history(run.info.run_id, "env_steps"))
+    runs = client.search_runs([experiment.experiment_id])
+    assert sorted(r.data.tags["seed"] for r in runs) == [str(s) for s in seeds]
+    stopped = set()
+    for run in runs:
+        assert run.info.status == "KILLED" and run.data.tags["lle_service.stopped_by"] == "SIGTERM"
+        stopped.add(max(m.step for m in client.get_metric_history(run.info.run_id, "env_steps")))
+    (stopped_at,) = stopped  # a batch's seeds stop together
     states = [json.loads(p.read_text()) for p in storage.rglob("trial_state.json")]
-    assert [s["loop"]["steps"] for s in states] == [stopped_at]  # the stop checkpoint only
-    assert len(list(storage.rglob("module_state.pt"))) == 1
+    if seeds_per_trial == 1:
+        assert [s["loop"]["steps"] for s in states] == [stopped_at]  # the stop checkpoint only
+    else:
+        assert [[loop["steps"] for loop in s["loops"]] for s in states] == [[stopped_at] * 2]
+    assert len(list(storage.rglob("module_state.pt"))) == len(seeds)
 
     resumed = Command([*argv, "--resume"], tmp_path)
     assert resumed.finish(timeout_s=900) == 0, resumed.output()
-    (run,) = client.search_runs([experiment.experiment_id])
-    assert run.info.status == "FINISHED"
-    history = client.get_metric_history(run.info.run_id, "env_steps")
-    steps = [m.step for m in history]
-    assert steps == sorted(set(steps)) and steps[-1] >= steps_total  # one series, no repeats
-    assert run.data.tags["tune.restored_from_env_steps"] == str(stopped_at)
+    runs = client.search_runs([experiment.experiment_id])
+    assert len(runs) == len(seeds)  # continued in the same runs
+    for run in runs:
+        assert run.info.status == "FINISHED"
+        history = client.get_metric_history(run.info.run_id, "env_steps")
+        steps = [m.step for m in history]
+        assert steps == sorted(set(steps)) and steps[-1] >= steps_total  # one series
+        assert run.data.tags["tune.restored_from_env_steps"] == str(stopped_at)

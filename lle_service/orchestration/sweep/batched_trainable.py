@@ -37,6 +37,11 @@ from lle_service.orchestration.sweep.trainable import (
 )
 
 
+#: Env steps a restored trial sampled to refill its replay buffers (not counted as the
+#: run's env steps: a restore changes no run's updates at given env steps).
+REFILLED_TAG = "lle_service.refilled_env_steps"
+
+
 def _mean_result(results: list[dict[str, Any]]) -> dict[str, Any]:
     """One Tune result from the seeds' results: numbers averaged over the seeds that have
     them (NaN if none), ``done_training`` when every seed is done."""
@@ -100,9 +105,7 @@ def batched_trainable(config: dict[str, Any], sweep: dict[str, Any]) -> None:
                                   **node_tags(previous)})
                 if checkpoint is not None:
                     tracker.set_tags({"tune.num_restores": restores,
-                                      "tune.restored_from_env_steps": states[i].steps,
-                                      "lle_service.refilled_env_steps":
-                                          batch.algo.refilled_steps})
+                                      "tune.restored_from_env_steps": states[i].steps})
         overhead.add("tracking_setup", t0)
         loops = [TrainingLoop(e, view, tracker=t, state=st,
                               log_after_step=t.max_logged_step() if t else -1)
@@ -164,9 +167,11 @@ def batched_trainable(config: dict[str, Any], sweep: dict[str, Any]) -> None:
             _wait_to_be_stopped()
         if rounds == 0:  # restored from the final checkpoint: nothing left to train
             report(rows_now(), True)
+        refilled = ({REFILLED_TAG: batch.algo.refilled_steps} if batch.algo.refilled_steps
+                    else {})
         for tracker, loop in zip(trackers, loops):
             if tracker:
-                tracker.set_tags({"final_env_steps": loop.state.steps})
+                tracker.set_tags({"final_env_steps": loop.state.steps, **refilled})
                 if scheduled:
                     tracker.flush()
                 else:
