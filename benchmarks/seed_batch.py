@@ -9,8 +9,9 @@ Each measurement is a fresh process: ``unbatched`` is one seed through
 ``N`` is ``rllib_models.seed_batch.SeedBatchSAC`` with seeds 0..N-1 (what a trial of
 ``seeds_per_trial: N`` runs). After the untimed random warm-up, ``--steps`` env steps per
 seed are timed (wall and this process's CPU), at the protocol's one update per env step.
-Printed per row: env steps/s per seed, the ratio to the unbatched trial's, CPU seconds per
-seed-step, peak RSS per seed. The cases are the learning-regime backbone on Reacher-v5
+Printed per row: each seed's env steps/s (wall), all seeds' env steps/s together (seed-steps
+/s), its ratio to the unbatched trial's (how many unbatched trials' worth of training one
+process does: the per-seed speed-up), CPU milliseconds per seed-step, peak RSS per seed. The cases are the learning-regime backbone on Reacher-v5
 (d = 32, hidden 64, batch 128: tune_configs/learning_regime.yaml) and the CPU preset on
 Pendulum-v1 (d = 128, hidden 256, batch 256: tune_configs/quickstart.yaml's sizes).
 """
@@ -149,8 +150,8 @@ def main() -> None:
         return
     rows = []
     print(f"case {args.case}, {args.steps} timed env steps per seed, one update each")
-    print(f"{'method':8} {'seeds':>9} {'steps/s/seed':>12} {'x unbatched':>11} "
-          f"{'total steps/s':>13} {'CPU ms/seed-step':>16} {'RSS MiB/seed':>12}")
+    print(f"{'method':8} {'seeds':>9} {'steps/s/seed':>12} {'seed-steps/s':>12} "
+          f"{'x unbatched':>11} {'CPU ms/seed-step':>16} {'RSS MiB/seed':>12}")
     for method in args.methods:
         base = None
         for n in [0, *args.seeds]:
@@ -159,14 +160,15 @@ def main() -> None:
             rate = result["env_steps"] / result["seconds"]
             base = base or rate
             row = {"case": args.case, "method": method, "seeds": n or "unbatched",
-                   "env_steps_per_s_per_seed": rate, "ratio_to_unbatched": rate / base,
+                   "env_steps_per_s_per_seed": rate,
+                   "ratio_to_unbatched": rate * seeds / base,
                    "total_env_steps_per_s": rate * seeds,
                    "cpu_ms_per_seed_step": 1e3 * result["cpu_seconds"]
                    / (result["env_steps"] * seeds),
                    "peak_rss_mib_per_seed": result["peak_rss_mib"] / seeds, **result}
             rows.append(row)
-            print(f"{method:8} {str(row['seeds']):>9} {rate:12.1f} {rate / base:11.2f} "
-                  f"{rate * seeds:13.1f} {row['cpu_ms_per_seed_step']:16.2f} "
+            print(f"{method:8} {str(row['seeds']):>9} {rate:12.1f} {rate * seeds:12.1f} "
+                  f"{rate * seeds / base:11.2f} {row['cpu_ms_per_seed_step']:16.2f} "
                   f"{row['peak_rss_mib_per_seed']:12.0f}", flush=True)
     if args.out:
         args.out.write_text(json.dumps(rows, indent=2))

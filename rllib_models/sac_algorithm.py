@@ -63,6 +63,10 @@ from rllib_models.sac_module import SACBackboneRLModule, VanillaSACRLModule
 from rllib_models.second_encoder_module import SecondEncoderRLModule
 
 NUM_UPDATES_LIFETIME = "num_sac_updates_lifetime"
+#: Env steps sampled only to refill an empty replay buffer after a restore, over the run's
+#: lifetime: not the run's env steps (a restore must not change what a run measures), so
+#: the training loop subtracts them from the env runners' count.
+REFILLED_ENV_STEPS = "num_env_steps_refilled_lifetime"
 BUFFER_SIZE = "replay_buffer_size"
 
 
@@ -219,6 +223,8 @@ class BackboneSAC(SAC):
         self._lle_schedule = self._new_lle_schedule() if config.lle else None
         # True after a restore without the buffer: the warm-up refill acts with the policy.
         self._refill_with_policy = False
+        # Env steps of such refills, over the run's lifetime (checkpointed).
+        self._refilled_steps = 0
         # (env-runner parameter, learner parameter) pairs copied after each cycle when the
         # learner runs on another device in this process (see below); else empty.
         self._weight_copies: list[tuple[Any, Any]] = []
@@ -315,6 +321,7 @@ class BackboneSAC(SAC):
             learner_results = [r.get() for r in self.learner_group.foreach_learner(reduce)]
             self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
         self.metrics.log_value(NUM_UPDATES_LIFETIME, self._num_updates, reduce="max")
+        self.metrics.log_value(REFILLED_ENV_STEPS, self._refilled_steps, reduce="max")
         self.metrics.log_value(BUFFER_SIZE, len(self.replay), window=1)
 
     def _train_batch(self, num_items: int) -> MultiAgentBatch:
@@ -342,7 +349,9 @@ class BackboneSAC(SAC):
         warmup_left = config.num_steps_sampled_before_learning_starts - self.replay.num_added
         if warmup_left > 0:
             with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
-                self._sample(warmup_left, random_actions=not self._refill_with_policy)
+                sampled = self._sample(warmup_left, random_actions=not self._refill_with_policy)
+            if self._refill_with_policy:
+                self._refilled_steps += sampled
             self._collect_metrics(learner_updated=False)
             return
 
@@ -408,6 +417,7 @@ class BackboneSAC(SAC):
     def get_state(self, *args, **kwargs) -> dict:
         state = super().get_state(*args, **kwargs)
         state["num_sac_updates"] = self._num_updates
+        state["refilled_env_steps"] = self._refilled_steps
         if self._lle_schedule:
             state["lle_updated_at"] = self._lle_schedule.last
         if self.config.get("store_buffer_in_checkpoints"):
@@ -419,6 +429,7 @@ class BackboneSAC(SAC):
         if self._weight_copies:  # restored in place on the learner's device: refresh the CPU copy
             self._copy_weights()
         self._num_updates = state.get("num_sac_updates", self._num_updates)
+        self._refilled_steps = state.get("refilled_env_steps", self._refilled_steps)
         schedule = self._lle_schedule
         if "transition_buffer" in state:
             self.replay.set_state(state["transition_buffer"])
@@ -428,7 +439,9 @@ class BackboneSAC(SAC):
             # A checkpoint without the buffer (store_buffer_in_checkpoints=False): the
             # buffer starts empty and is refilled with `learning_starts` env steps of the
             # restored policy (not uniform-random actions: the policy is trained), then
-            # updates resume. The LLE schedule counts the new buffer's steps, as at setup.
+            # updates resume. The refill is not the run's env steps (REFILLED_ENV_STEPS), so
+            # the run ends with the updates an uninterrupted one has at the same env steps.
+            # The LLE schedule counts the new buffer's steps, as at setup.
             self._refill_with_policy = True
             if schedule and schedule.unit == "updates":
                 # The update count is restored, so the schedule continues where it was.

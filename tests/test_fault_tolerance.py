@@ -238,10 +238,13 @@ def test_failing_trial_is_retried_from_its_checkpoint_in_the_same_mlflow_run(
     assert 200 <= restored_at < 350  # the last checkpoint before the failure
     assert "injected failure" in ok.data.tags["tune.last_error"]
     updates = dict(assert_one_series(client, ok.info.run_id, 600))
-    # No replay buffer in the checkpoint: learning_starts policy steps refill it, no updates.
+    # No replay buffer in the checkpoint: learning_starts (200) policy steps refill it, no
+    # updates meanwhile, and they are not the run's env steps: the updates go on from the
+    # restore at one per env step and end where an uninterrupted run's do.
+    assert ok.data.tags["lle_service.refilled_env_steps"] == "200"
     after = min(s for s in updates if s > restored_at)
-    assert after == restored_at + 200 and updates[after] == updates[restored_at]
-    assert updates[max(updates)] > updates[after]
+    assert updates[after] - updates[restored_at] == after - restored_at
+    assert updates[600] == 600 - 200
 
     bad = by_marker["always.marker"]
     assert bad.info.status == "FAILED"

@@ -920,3 +920,31 @@ def test_report_from_checkpoints_draws_attention_and_local_reconstruction_error(
     report_run = client.search_runs([exp_id], "tags.`lle_service.report` = '1'")[0]
     logged = {a.path for a in client.list_artifacts(report_run.info.run_id, "report/figures")}
     assert "report/figures/local_reconstruction_error_Pendulum-v1.png" in logged
+
+
+def test_a_run_with_fewer_updates_than_its_protocol_makes_is_flagged_not_averaged():
+    """A restored run that counted its buffer refill as env steps (what the service did
+    before): 3,000 updates at 5,000 env steps where the UTD-1 protocol after 1,000 warm-up
+    steps makes 4,000. It is left out with the count; its uninterrupted twin is kept; a
+    protocol of 2,500 steps then 1,000 updates is counted by its cycles."""
+    from lle_service.report.data import RunRecord, exclusion_reason, expected_updates
+
+    params = {"protocol.learning_starts": "1000", "protocol.train_every": "1",
+              "protocol.gradient_steps": "1", "sac.num_env_runners": "0",
+              "sac.num_envs_per_env_runner": "1"}
+    tags = {"env": "Pendulum-v1", "method": "sac", "seed": "0", "tune.num_restores": "1"}
+
+    def record(updates: float) -> RunRecord:
+        return RunRecord("r", "n", "FINISHED", "1", tags, params,
+                         {"eval/episode_return_mean": -150.0, "env_steps": 5000.0,
+                          "updates": updates})
+
+    assert exclusion_reason(record(4000.0), "eval/episode_return_mean") is None
+    reason = exclusion_reason(record(3000.0), "eval/episode_return_mean")
+    assert reason == ("3,000 SAC updates at 5,000 env steps where its protocol makes 4,000 "
+                      "(-1,000; restored 1 time(s))")
+    robosuite = {**params, "protocol.learning_starts": "3300", "protocol.train_every": "2500",
+                 "protocol.gradient_steps": "1000"}
+    assert expected_updates(robosuite, 3300 + 2 * 2500) == 2000
+    assert expected_updates(robosuite, 3300 + 2 * 2500 - 1) == 1000
+    assert expected_updates({**params, "sac.num_envs_per_env_runner": "4"}, 5000) is None

@@ -225,8 +225,9 @@ class SweepCheckpointing(StrictModel):
     plus the trial's loop state (env steps, evaluation schedule, wall time) and its MLflow
     run id. The replay buffer is included only with ``store_buffer: true``; without it a
     restored trial starts with an empty buffer, refills it with ``protocol.learning_starts``
-    env steps of its restored policy (counted in the env steps, no updates meanwhile), then
-    continues updating. The last checkpoint of a trial (always written) is also logged to its
+    env steps of its restored policy (not counted as the run's env steps, tag
+    ``lle_service.refilled_env_steps``; no updates meanwhile), then continues updating: it
+    ends with the updates an uninterrupted trial has at the same env steps. The last checkpoint of a trial (always written) is also logged to its
     MLflow run under ``checkpoint/``."""
 
     every_iterations: PositiveInt = Field(

@@ -219,7 +219,7 @@ class TrainingLoop:
             NUM_ENV_STEPS_SAMPLED_LIFETIME,
         )
 
-        from rllib_models.sac_algorithm import NUM_UPDATES_LIFETIME
+        from rllib_models.sac_algorithm import NUM_UPDATES_LIFETIME, REFILLED_ENV_STEPS
 
         exp, st = self.experiment, self.state
         total = exp.stop.env_steps
@@ -241,7 +241,10 @@ class TrainingLoop:
             result = self.algo.train()
             now = time.perf_counter()
             env_results = result.get(ENV_RUNNER_RESULTS, {})
-            st.steps = int(env_results.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, st.steps))
+            # A refill of the replay buffer after a restore is not the run's env steps.
+            refilled = int(result.get(REFILLED_ENV_STEPS, 0))
+            st.steps = int(env_results.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, st.steps + refilled)
+                           ) - refilled
             st.updates = int(result.get(NUM_UPDATES_LIFETIME, st.updates))
             st.iterations += 1
             dt = max(now - prev_t, 1e-9)

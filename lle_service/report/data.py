@@ -150,7 +150,41 @@ def exclusion_reason(record: RunRecord, metric: str) -> str | None:
         return f"seed tag {record.tags['seed']!r} is not an integer"
     if metric not in record.latest_metrics:
         return f"no {metric} logged"
-    return None
+    return update_count_mismatch(record)
+
+
+def expected_updates(params: dict[str, str], env_steps: int) -> int | None:
+    """The SAC updates a run of these params makes by ``env_steps``: after the
+    ``learning_starts`` warm-up, ``gradient_steps`` per ``train_every`` env steps (the
+    protocol's cycles, docs/design.md §5); None where that is not exact (several envs per
+    sampling call overshoot a cycle) or the params are missing."""
+    try:
+        starts = int(params["protocol.learning_starts"])
+        every = int(params["protocol.train_every"])
+        steps = int(params["protocol.gradient_steps"])
+        if params.get("sac.num_env_runners", "0") != "0" or params.get(
+                "sac.num_envs_per_env_runner", "1") != "1":
+            return None
+    except (KeyError, ValueError):
+        return None
+    return max(0, (env_steps - starts) // every) * steps
+
+
+def update_count_mismatch(record: RunRecord) -> str | None:
+    """Why a run's update count is not its protocol's at its last logged env steps (a
+    restore that counted its buffer refill as env steps, as the service did before the
+    refill stopped counting), or None: such a run trained less than its peers at the same
+    env steps and is not averaged with them."""
+    updates, env_steps = record.latest_metrics.get("updates"), record.latest_metrics.get(
+        "env_steps")
+    if updates is None or env_steps is None:
+        return None
+    expected = expected_updates(record.params, int(env_steps))
+    if expected is None or int(updates) == expected:
+        return None
+    return (f"{int(updates):,} SAC updates at {int(env_steps):,} env steps where its protocol "
+            f"makes {expected:,} ({int(updates) - expected:+,}; restored "
+            f"{record.tags.get('tune.num_restores', '0')} time(s))")
 
 
 def load_history(client: MlflowClient, record: RunRecord, metrics: tuple[str, ...]) -> None:

@@ -26,6 +26,7 @@ from typing import Any
 
 from lle_service.orchestration.sweep.specs import search_tags, trial_experiments
 from lle_service.orchestration.sweep.trainable import (
+    REFILLED_TAG,
     TRIAL_STATE_FILE,
     Overhead,
     _trial_run,
@@ -35,11 +36,6 @@ from lle_service.orchestration.sweep.trainable import (
     node_tags,
     quiet_trial_logs,
 )
-
-
-#: Env steps a restored trial sampled to refill its replay buffers (not counted as the
-#: run's env steps: a restore changes no run's updates at given env steps).
-REFILLED_TAG = "lle_service.refilled_env_steps"
 
 
 def _mean_result(results: list[dict[str, Any]]) -> dict[str, Any]:

@@ -18,6 +18,9 @@ logger = logging.getLogger(__name__)
 
 #: Files a trial's Tune checkpoint holds next to RLlib's.
 TRIAL_STATE_FILE = "trial_state.json"
+#: Env steps a restored trial sampled to refill its replay buffer (not counted as the run's
+#: env steps: a restore changes no run's updates at given env steps).
+REFILLED_TAG = "lle_service.refilled_env_steps"
 
 
 def _trial_run(tracking_uri: str, sweep_id: str, trial_id: str, experiment: Experiment,
@@ -274,7 +277,9 @@ def sweep_trainable(config: dict[str, Any], sweep: dict[str, Any]) -> None:
             report({"env_steps": loop.state.steps, "updates": loop.state.updates,
                     "perf/env_steps_per_s": 0.0, **loop.state.eval_metrics}, True)
         if tracker:
-            tracker.set_tags({"final_env_steps": loop.state.steps})
+            refilled = getattr(algo, "_refilled_steps", 0)
+            tracker.set_tags({"final_env_steps": loop.state.steps,
+                              **({REFILLED_TAG: refilled} if refilled else {})})
             if scheduled:  # the driver marks it FINISHED (or early stopped: KILLED)
                 tracker.flush()
             else:
