@@ -266,3 +266,110 @@ def test_a_loss_that_cannot_be_vmapped_is_one_line_naming_the_plugin():
     refs = references(algo)
     reference_updates(algo, refs, 2)
     assert refs[0][3].critic_updates == 2
+
+
+# --------------------------------------------------------------------------------------
+# What a user writes: seeds_per_trial and --seeds
+# --------------------------------------------------------------------------------------
+
+
+def batched_sweep(**changes) -> dict:
+    data = {"name": "packed", "base": {"env": "Pendulum-v1", "stop": {"env_steps": 6000}},
+            "grid": {"method": ["sac", "sac_lle"], "seed": [4, 0, 1, 2, 3, 5, 6]},
+            "seeds_per_trial": 3}
+    data.update(changes)
+    return data
+
+
+def test_seeds_per_trial_packs_the_seed_axis_in_its_order_with_a_remainder():
+    from lle_service.config import Sweep
+    from lle_service.config.sweep import trial_axes
+    from lle_service.orchestration.sweep.specs import trial_specs
+
+    sweep = Sweep.model_validate(batched_sweep())
+    trials = sweep.trial_points()
+    assert [(p["method"], p["seeds"]) for p, _ in trials] == [
+        ("sac", [4, 0, 1]), ("sac", [2, 3, 5]), ("sac", [6]),
+        ("sac_lle", [4, 0, 1]), ("sac_lle", [2, 3, 5]), ("sac_lle", [6])]
+    assert sweep.num_trials == 6 and len(sweep.grid_points()) == 14
+    assert [[e.seed for e in exps] for _, exps in trials][:3] == [[4, 0, 1], [2, 3, 5], [6]]
+    assert dict(trial_axes(sweep))["seeds"] == [[4, 0, 1], [2, 3, 5], [6]]
+    specs = trial_specs(sweep)
+    assert specs[0]["label"] == "Pendulum-v1-sac-s4,0,1"
+    assert [e["tracking"]["run_name"] for e in specs[0]["experiments"]] == [
+        "Pendulum-v1-sac-s4", "Pendulum-v1-sac-s0", "Pendulum-v1-sac-s1"]
+    assert Sweep.model_validate(batched_sweep(seeds_per_trial=1)).num_trials == 14
+
+
+@pytest.mark.parametrize("changes, field, words", [
+    ({"grid": {"method": ["sac"]}}, "seeds_per_trial",
+     "packs the grid's seed axis, but the grid has none"),
+    ({"base": {"env": "Pendulum-v1", "stop": {"env_steps": 6000},
+               "sac": {"num_env_runners": 2}}}, "base.sac.num_env_runners", "allowed 0"),
+    ({"base": {"env": "Pendulum-v1", "stop": {"env_steps": 6000}, "sac": {"compile": True}}},
+     "base.sac.compile", "allowed false"),
+    ({"seeds_per_trial": 257}, "seeds_per_trial", "less than or equal to 256"),
+])
+def test_a_sweep_a_batch_cannot_run_is_one_line_naming_the_field(tmp_path, changes, field,
+                                                                 words):
+    import yaml
+
+    from lle_service.config import ConfigError, load_config
+
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(batched_sweep(**changes)))
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    lines = [line for line in err.value.errors if f": {field}: " in line]
+    assert len(lines) == 1 and words in lines[0], err.value.errors
+
+
+def test_validate_reports_the_runs_seeds_per_trial_and_the_largest_trials_memory(tmp_path,
+                                                                                  capsys):
+    import yaml
+
+    from lle_service.cli import main
+
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(batched_sweep()))
+    assert main(["validate", str(path)]) == 0
+    out = capsys.readouterr().out
+    # Pendulum: 1,000,000 transitions x 66 bytes per buffer, 3 buffers + the process.
+    assert (f"OK {path}: sweep 'packed' with 6 trial(s), 14 runs: up to 3 seeds per trial; "
+            "the largest trial needs 0.7 GiB (3 seed(s) x 0.1 GiB for the replay buffer "
+            "(1,000,000 transitions x 66 bytes") in out
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("0,1,2", [0, 1, 2]), ("0-3", [0, 1, 2, 3]), ("7, 0-1", [7, 0, 1]),
+])
+def test_seed_lists(text, expected):
+    from lle_service.config.seed_batches import parse_seed_list
+
+    assert parse_seed_list(text) == expected
+
+
+@pytest.mark.parametrize("text, words", [
+    ("0,x", "'x' is not a seed or a range"), ("1,1", "seed 1 is given twice"),
+    ("-3", "is not a seed or a range"), ("0-300", "one batch takes at most 256"),
+    ("4294967296", "outside [0, 4294967295]"),
+])
+def test_bad_seed_lists_are_one_line_before_anything_starts(tmp_path, capsys, text, words):
+    from lle_service.cli import main
+
+    path = tmp_path / "exp.yaml"
+    path.write_text("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: 6000}\n")
+    assert main(["train", str(path), "--seeds", text, "--no-tracking"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("--seeds: ") and words in err[0], err
+
+
+def test_train_seeds_refuses_what_a_batch_cannot_run(tmp_path, capsys):
+    from lle_service.cli import main
+
+    path = tmp_path / "exp.yaml"
+    path.write_text("env: Pendulum-v1\nmethod: sac\nstop: {env_steps: 6000}\n"
+                    "sac: {num_env_runners: 1}\n")
+    assert main(["train", str(path), "--seeds", "0,1", "--no-tracking"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("sac.num_env_runners: 1, but a batch of seeds") and "(--seeds)" in line

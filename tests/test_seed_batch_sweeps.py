@@ -82,6 +82,10 @@ def test_a_batched_seed_logs_what_its_unbatched_run_logs(ray_local, mlflow_serve
             assert ([s for s, _ in steps(client, run_.info.run_id, key)]
                     == [s for s, _ in steps(client, one.info.run_id, key)]), key
         assert steps(client, run_.info.run_id, "updates")[-1][1] == 300  # 400 - 100 warm-up
+        # Every row's rate is one round's: its first row's clock starts before the batch's
+        # first iteration (not after it: a rate of ~1e8 env steps/s).
+        rates = [v for _, v in steps(client, run_.info.run_id, "perf/env_steps_per_s")]
+        assert 0 < min(rates) and max(rates) < 20_000, rates
     # Each seed's own checkpoint, logged to its own run: the weights-only files and RLlib's.
     from ray.rllib.core.rl_module.rl_module import RLModule
 

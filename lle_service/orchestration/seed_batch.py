@@ -107,8 +107,15 @@ class SeedBatch:
         iteration; yields each seed's row (None: that seed's loop is done). A seed whose
         loop is done (its budget) stops training; ``should_stop`` is checked before every
         round and marks every loop stopped."""
+        import time
+
         iterators = [loop.iterations() for loop in loops]
         live = [loop.state.steps < e.stop.env_steps for loop, e in zip(loops, self.experiments)]
+        now = time.perf_counter()
+        for loop in loops:  # a loop's clocks start before the batch's first iteration
+            loop.rate_from = now
+            if loop.started_at is None:
+                loop.started_at = now
         for loop, alive in zip(loops, live):
             loop.done = loop.done or not alive
         while any(live):

@@ -207,6 +207,10 @@ class TrainingLoop:
         # ends the loop between iterations, where the algorithm's state is consistent.
         self.should_stop = should_stop
         self.stopped = False
+        #: perf_counter() the first row's rates count from (default: when the first
+        #: iteration starts; a batch of seeds sets it before its first batched iteration,
+        #: which runs before any seed's loop asks for its result).
+        self.rate_from: float | None = None
 
     def _evaluate(self) -> dict[str, float]:
         exp = self.experiment
@@ -226,7 +230,8 @@ class TrainingLoop:
         eval_every = exp.eval.interval_env_steps
         budget = exp.stop.time_budget_s
         t_start = self.started_at if self.started_at is not None else time.perf_counter()
-        prev_t, prev_steps, prev_updates = time.perf_counter(), st.steps, st.updates
+        prev_t = self.rate_from if self.rate_from is not None else time.perf_counter()
+        prev_steps, prev_updates = st.steps, st.updates
 
         def wall(now: float) -> float:
             return st.wall_s + now - t_start
