@@ -214,6 +214,15 @@ CASES = [
     # ---- search blocks and schedulers -----------------------------------------------------
     Case("search-loguniform-from-zero", "search.space.sac.tau",
          SWEEP + "search: {num_samples: 2, space: {sac.tau: {loguniform: [0, 0.1]}}}\n"),
+    # sac.tau's own range (> 0) would reject a bound of 0 anyway; lle.lambda_rec allows 0
+    # and sac.target_entropy any negative float, so only loguniform's own check stops these.
+    Case("search-loguniform-from-zero-where-zero-is-allowed",
+         "search.space.lle.lambda_rec: loguniform needs low > 0",
+         SWEEP + "search: {num_samples: 2, space: {lle.lambda_rec: {loguniform: [0, 1]}}}\n"),
+    Case("search-loguniform-negative-where-negatives-are-allowed",
+         "search.space.sac.target_entropy: loguniform needs low > 0",
+         SWEEP + "search: {num_samples: 2, space: {sac.target_entropy: "
+         "{loguniform: [-4, -1]}}}\n"),
     Case("search-bounds-unordered", "search.space.sac.tau",
          SWEEP + "search: {num_samples: 2, space: {sac.tau: {uniform: [0.5, 0.1]}}}\n"),
     Case("search-bound-inf", "search.space.sac.tau",

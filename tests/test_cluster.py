@@ -376,13 +376,18 @@ def test_mlflow_outage_loses_no_metric_or_fails_the_trial_with_one_line(
 
 def test_worker_node_killed_mid_trial_resumes_on_another_node(ray_cluster, mlflow_s3_server,
                                                               s3_server, tmp_path):
+    """The trial is a batch of two seeds (seeds_per_trial: 2): both seeds' runs move to the
+    other node together and continue in place. (An unbatched trial's restore on the cluster
+    is the SIGKILLed trial above: Tune's restore of a trial is the same either way.)"""
     name = f"test-node-loss-{uuid.uuid4().hex[:6]}"
     sweep = tmp_path / "node_loss.yaml"
     sweep.write_text(yaml.safe_dump({
         "name": name,
         "base": {**TINY, "env": {"name": "ProbePendulum-v1",
-                                 "options": {"step_sleep_s": 0.03}},
+                                 "options": {"step_sleep_s": 0.015}},
                  "stop": {"env_steps": TOTAL_STEPS}},
+        "grid": {"seed": [0, 1]},
+        "seeds_per_trial": 2,
         "checkpoint": {"every_iterations": 1},
         "max_failures": 1,
     }))
@@ -411,11 +416,12 @@ def test_worker_node_killed_mid_trial_resumes_on_another_node(ray_cluster, mlflo
           f"{killed_at:.0f}s)")
     assert f"job {job} SUCCEEDED" in output, output[-6000:]
     client, found = runs(mlflow_s3_server.uri, name)
-    assert len(found) == 1  # the restored trial continued its run
-    run = found[0]
-    assert run.info.status == "FINISHED"
-    history = run.data.tags["ray.node_history"].split(",")
-    assert history[0] == node_id and len(history) == 2 and history[1] != node_id
-    assert history[1] in survivors
-    restored_at = assert_restored_once_without_gaps_or_duplicates(client, run, TOTAL_STEPS)
-    assert restored_at >= 200
+    assert sorted(r.data.tags["seed"] for r in found) == ["0", "1"]  # continued in place
+    assert len({r.data.tags["trial_id"] for r in found}) == 1
+    for run in found:
+        assert run.info.status == "FINISHED"
+        history = run.data.tags["ray.node_history"].split(",")
+        assert history[0] == node_id and len(history) == 2 and history[1] != node_id
+        assert history[1] in survivors
+        restored_at = assert_restored_once_without_gaps_or_duplicates(client, run, TOTAL_STEPS)
+        assert restored_at >= 200

@@ -480,6 +480,34 @@ def test_robosuite_dims_compose_for_other_robots_and_are_measured_otherwise():
     assert (described["obs_dim"], described["action_dim"]) == (60, 4)  # position 3 + gripper
 
 
+def test_a_part_controller_drives_every_arm_of_a_two_arm_task():
+    """A part controller (robosuite 1.4's name, OSC_POSITION: 3 numbers per arm) is on every
+    arm: both arms of one bimanual Baxter (checked on the built robot: its arm controllers
+    and the action size, 2 arms x (3 + 1 gripper)), and the arm of each of two Pandas (their
+    configs; a single-arm robot's arm is robosuite's "right")."""
+    from lle_service.envs.robosuite_envs import controller_configs, import_robosuite
+
+    import_robosuite()
+    spec = get_env_spec("TwoArmLift")
+    pandas = controller_configs(spec.validate_options({"controller": "OSC_POSITION"}))
+    assert len(pandas) == 2
+    assert [c["body_parts"]["right"]["type"] for c in pandas] == ["OSC_POSITION"] * 2
+    baxter = {"robots": ["Baxter"], "controller": "OSC_POSITION"}
+    (config,) = controller_configs(spec.validate_options(baxter))
+    assert {side: config["body_parts"][side]["type"] for side in ("right", "left")} == {
+        "right": "OSC_POSITION", "left": "OSC_POSITION"}
+    env = make_env("TwoArmLift", baxter, horizon=2, seed=0)
+    try:
+        (robot,) = env.raw_env.robots
+        assert robot.arms == ["right", "left"]
+        for arm in robot.arms:
+            controller = robot.part_controllers[arm]
+            assert (controller.name, controller.control_dim) == ("OSC_POSITION", 3), arm
+        assert env.action_space.shape == (2 * (3 + 1),)
+    finally:
+        env.close()
+
+
 def test_robosuite_options_are_checked_against_the_table():
     """Robots, controllers and two-arm configurations are validated before anything is
     built, against what robosuite 1.5.2 offers (robosuite_dims.json)."""

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 
 import gymnasium as gym
@@ -77,6 +78,70 @@ def test_a_goal_conditioned_robotics_task_is_flattened_in_key_order_with_its_suc
         assert (terminated, truncated, env.horizon) == (False, False, 50)
     finally:
         env.close()
+
+
+class _UnsortedDictEnv(gym.Env):
+    """A Dict observation whose key order is not sorted: gymnasium keeps an OrderedDict's
+    order (a plain dict's keys it sorts), nested Dict included. Every leaf has its own
+    bounds and values, so a leaf out of place shows in the flat vector and its bounds."""
+
+    def __init__(self):
+        box = lambda k, shape: gym.spaces.Box(-10.0 * (k + 1), 10.0 * (k + 1), shape,
+                                              np.float64)
+        self.observation_space = gym.spaces.Dict(OrderedDict([
+            ("zeta", box(0, (2,))),
+            ("alpha", box(1, (2, 3))),
+            ("mid", gym.spaces.Dict(OrderedDict([("y", box(2, (1,))), ("b", box(3, (2,)))]))),
+        ]))
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self._t = 0
+
+    def _obs(self):
+        t = self._t
+        return {"alpha": np.arange(6.0).reshape(2, 3) + 10 + t,  # a plain dict, sorted keys
+                "mid": {"b": np.array([30.0, 31.0]) + t, "y": np.array([20.0]) + t},
+                "zeta": np.array([0.0, 1.0]) + t}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self._t += 1
+        return self._obs(), 0.0, False, False, {}
+
+
+def test_a_dict_observation_is_flattened_in_the_spaces_own_unsorted_key_order():
+    """The Dict's own order (zeta, alpha, mid.y, mid.b; depth first), not the sorted one
+    (alpha, mid.b, mid.y, zeta), for the vector and for its bounds."""
+    env_id = "LleTestUnsortedDict-v0"
+    gym.register(env_id, entry_point=_UnsortedDictEnv, max_episode_steps=5)
+    try:
+        raw = gym.make(env_id)
+        assert list(raw.unwrapped.observation_space.spaces) == [
+            "zeta", "alpha", "mid"]  # gymnasium kept the order: the premise of this test
+        raw.close()
+        env = make_env(f"gymnasium:{env_id}", seed=0)
+        try:
+            _assert_flat_float32(env)
+            assert env.observation_space.shape == (2 + 6 + 1 + 2,)
+            np.testing.assert_array_equal(env.observation_space.high, np.concatenate(
+                [np.full(2, 10.0), np.full(6, 20.0), np.full(1, 30.0), np.full(2, 40.0)]))
+            np.testing.assert_array_equal(env.observation_space.low,
+                                          -env.observation_space.high)
+            flat, _ = env.reset(seed=0)
+            for t in range(3):
+                expected = np.concatenate([np.array([0.0, 1.0]) + t,
+                                           np.arange(6.0) + 10 + t,
+                                           np.array([20.0]) + t,
+                                           np.array([30.0, 31.0]) + t]).astype(np.float32)
+                np.testing.assert_array_equal(flat, expected)
+                flat, *_ = env.step(np.zeros(1, np.float32))
+        finally:
+            env.close()
+    finally:
+        del gym.registry[env_id]
 
 
 def test_the_success_signal_of_an_env_that_calls_it_success():

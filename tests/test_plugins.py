@@ -141,6 +141,18 @@ def test_own_learning_rate_gives_its_own_optimizer_and_the_encoder_the_loss_grad
     b = batch()
     loss, metrics = aux(module=module, z=module.encoder(b["obs"]), **b)
     assert loss.ndim == 0 and set(metrics) == {"inverse_abs_error"}
+    # The loss written again in numpy from the inverse model's weights: a_hat =
+    # tanh(W2 relu(W1 [z ; z'] + b1) + b2), the MSE over batch and action dims, and the
+    # mean absolute error beside it.
+    with torch.no_grad():
+        zz = torch.cat([module.encoder(b["obs"]), module.encoder(b["next_obs"])], -1).numpy()
+    (w1, b1), (w2, b2) = ((aux.model[i].weight.detach().numpy(),
+                           aux.model[i].bias.detach().numpy()) for i in (0, 2))
+    residual = np.tanh(np.maximum(zz @ w1.T + b1, 0.0) @ w2.T + b2) - b["actions"].numpy()
+    expected_mse, expected_mae = np.mean(residual ** 2), np.mean(np.abs(residual))
+    assert expected_mse > 1e-3  # an untrained inverse model: far from a zero loss
+    assert loss.item() == pytest.approx(expected_mse, rel=1e-5)
+    assert metrics["inverse_abs_error"].item() == pytest.approx(expected_mae, rel=1e-5)
     loss.backward()
     assert all(grads(module.encoder.parameters())) and all(grads(own))
     assert not any(grads(module.actor.parameters()))
@@ -156,6 +168,9 @@ def test_own_learning_rate_gives_its_own_optimizer_and_the_encoder_the_loss_grad
                             autotune_alpha=True)
     stats = sac_update(module, optimizers, hp, SACCounters(), *b.values())
     assert {"aux/sac_inverse", "aux/inverse_abs_error"} <= set(stats)
+    # What is logged is the loss of the weights before this update's steps.
+    assert float(stats["aux/sac_inverse"]) == pytest.approx(expected_mse, rel=1e-5)
+    assert float(stats["aux/inverse_abs_error"]) == pytest.approx(expected_mae, rel=1e-5)
     assert all(not torch.equal(a, p) for a, p in zip(before, own))  # its optimizer stepped
 
 
@@ -447,7 +462,11 @@ def test_a_sweep_with_the_example_method_and_its_report(ray_local, mlflow_server
         "test-plugin-sweep").experiment_id])
     (plugin_run,) = [r for r in runs if r.data.tags["method"] == "sac_inverse"]
     assert plugin_run.data.params["method_options.lr"] == "0.002"
-    assert plugin_run.data.metrics["aux/sac_inverse"] >= 0
+    # The logged MSE against the logged mean absolute error of the same updates: mean(e^2)
+    # >= mean(|e|)^2 (Jensen; also for any averaging of both over updates), and finite.
+    mse = plugin_run.data.metrics["aux/sac_inverse"]
+    mae = plugin_run.data.metrics["aux/inverse_abs_error"]
+    assert np.isfinite(mse) and 0 < mae and mse >= mae ** 2 * (1 - 1e-6), (mse, mae)
 
     out = in_tmp_cwd / "report"
     assert main(["report", "--sweep-id", result.sweep_id, "--tracking-uri", mlflow_server,

@@ -922,6 +922,86 @@ def test_report_from_checkpoints_draws_attention_and_local_reconstruction_error(
     assert "report/figures/local_reconstruction_error_Pendulum-v1.png" in logged
 
 
+def _local_reconstruction_error_reference(obs: np.ndarray, z: np.ndarray, k: int,
+                                           reg: float = 1e-3) -> np.ndarray:
+    """rllib_models.lle.local_reconstruction_error(normalize=True), written again in numpy:
+    the k nearest other states in observation space, sum-to-one least-squares weights
+    reconstructing z_i from their z's (Gram + reg * trace * I), the mean squared residual
+    over the d dims, divided by the embeddings' mean per-dim variance."""
+    obs, z = obs.astype(np.float64), z.astype(np.float64)
+    d2 = ((obs[:, None, :] - obs[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    errors = np.empty(len(obs))
+    for i, row in enumerate(d2):
+        z_nb = z[np.argsort(row)[:k]]
+        gram = (z_nb - z[i]) @ (z_nb - z[i]).T
+        gram += (reg + 1e-10) * np.trace(gram) * np.eye(k)
+        w = np.linalg.solve(gram, np.ones(k))
+        w /= w.sum()
+        errors[i] = np.mean((z[i] - w @ z_nb) ** 2)
+    return errors / z.var(axis=0).mean()
+
+
+@pytest.mark.parametrize("method", ["sac", "sac_lle"])
+def test_the_untrained_control_is_a_fresh_module_seeded_by_the_run(tmp_path, method):
+    """analyse_controls on a saved module whose weights are not the initialisation under
+    the run's seed: "untrained" is the same architecture initialised under that seed (built
+    here), "trained" the checkpoint's, "shuffled" the trained rows permuted by the seed; each
+    median against the numpy reference of the error; building the untrained module does
+    not move the caller's torch RNG."""
+    from types import SimpleNamespace
+
+    import torch
+    from ray.rllib.core import DEFAULT_MODULE_ID
+
+    from lle_service.checkpoints import build_module, load_checkpoint, write_checkpoint_files
+    from lle_service.config import Experiment
+    from lle_service.report.checkpoints import ROLLOUT_SEED
+    from lle_service.report.reconstruction_controls import analyse_controls, control_embedding
+    from lle_service.rollout import rollout
+
+    run_seed = 3
+    experiment = Experiment.model_validate({
+        "env": "Pendulum-v1", "method": method, "seed": run_seed,
+        "protocol": {"preset": "default", "horizon": 60, "learning_starts": 100,
+                     "batch_size": 16, "lle_batch_size": 32},
+        "sac": {"feature_dim": 4, "encoder_hidden": [16], "actor_hidden": [16],
+                "critic_hidden": [16]},
+        "lle": {"token_size": 2}, "stop": {"env_steps": 200},
+        "tracking": {"enabled": False}})
+    torch.manual_seed(run_seed + 100)  # the "trained" weights: not the run seed's init
+    weights = {name: value.detach().numpy().copy()
+               for name, value in build_module(experiment).state_dict().items()}
+    algo = SimpleNamespace(learner_group=SimpleNamespace(
+        get_weights=lambda module_ids: {DEFAULT_MODULE_ID: weights}))
+    write_checkpoint_files(tmp_path, algo, experiment, run_id=None, tracking_uri=None)
+
+    # The states analyse_controls measures on (the checkpoint section's rollout), and the
+    # caller's torch RNG after loading and rolling out: building the untrained module under
+    # the run's seed must not move it further.
+    torch.manual_seed(12345)
+    trained, _, _ = load_checkpoint(tmp_path)
+    obs = torch.as_tensor(np.concatenate(
+        rollout(trained, experiment, 1, seed=ROLLOUT_SEED).observations), dtype=torch.float32)
+    rng_after_rollout = torch.get_rng_state()
+    torch.manual_seed(12345)
+    result = analyse_controls(tmp_path, method, episodes=1, seed=run_seed)
+    assert torch.equal(torch.get_rng_state(), rng_after_rollout)
+
+    torch.manual_seed(run_seed)
+    untrained = build_module(experiment).eval()
+    z = {"trained": control_embedding(trained, method, obs).numpy(),
+         "untrained": control_embedding(untrained, method, obs).numpy()}
+    z["shuffled"] = z["trained"][torch.randperm(
+        len(obs), generator=torch.Generator().manual_seed(run_seed)).numpy()]
+    assert (result.states, result.d, result.k) == (60, 4, 4)
+    expected = {name: float(np.median(_local_reconstruction_error_reference(
+        obs.numpy(), z[name], k=4))) for name in ("trained", "untrained", "shuffled")}
+    # The premise: the two modules' errors are far apart, so a mix-up shows.
+    assert abs(expected["untrained"] - expected["trained"]) > 0.05 * expected["trained"]
+    assert result.medians == pytest.approx(expected, rel=1e-4)
+
+
 def test_a_run_with_fewer_updates_than_its_protocol_makes_is_flagged_not_averaged():
     """A restored run that counted its buffer refill as env steps (what the service did
     before): 3,000 updates at 5,000 env steps where the UTD-1 protocol after 1,000 warm-up

@@ -3,11 +3,12 @@
 the report's tuning and sensitivity sections.
 
 The draws are checked against Tune's own generator (same file, same values; every
-configuration at every grid point); a real ASHA sweep on Pendulum stops trials and its
-report lists them apart; a real Optuna sweep is interrupted with SIGINT and resumed without
-a configuration drawn twice or lost; fANOVA ranks a synthetic objective's one relevant
-hyperparameter first, directly and from MLflow runs through `lle-service report`. Bad
-search blocks are in tests/test_bad_inputs.py's corpus (one line each)."""
+configuration at every grid point) and, 3,000 of them, against scipy.stats; a real ASHA
+sweep on Pendulum stops trials and its report lists them apart; a real Optuna sweep is
+interrupted with SIGINT and resumed without a configuration drawn twice or lost; fANOVA
+ranks a synthetic objective's one relevant hyperparameter first, directly and from MLflow
+runs through `lle-service report`. Bad search blocks are in tests/test_bad_inputs.py's
+corpus (one line each)."""
 
 from __future__ import annotations
 
@@ -77,9 +78,10 @@ def test_the_yaml_spelling_counts_grid_points_times_samples(tmp_path, capsys):
         "max_trials (11); shrink the grid or num_samples or raise max_trials"]
 
 
-def tune_generated_configs(sweep: Sweep) -> list[dict]:
+def tune_generated_configs(sweep: Sweep, storage: Path) -> list[dict]:
     """The trial configs Tune's BasicVariantGenerator makes for the sweep, in order (what
-    the driver hands the Tuner; no Ray needed to generate them)."""
+    the driver hands the Tuner; no Ray needed to generate them). ``storage``: the Tune
+    experiment's storage path, a test's own tmp_path (never a folder shared by runs)."""
     from ray.tune.experiment import Experiment as TuneExperiment
 
     from lle_service.config import sweep_axes
@@ -89,7 +91,7 @@ def tune_generated_configs(sweep: Sweep) -> list[dict]:
     generator = setup.search_alg
     generator.add_configurations(TuneExperiment(
         "draws", lambda config: None, config=setup.param_space,
-        num_samples=setup.num_samples, storage_path="/tmp/lle-test-draws"))
+        num_samples=setup.num_samples, storage_path=str(storage / "tune-draws")))
     configs = []
     while (trial := generator.next_trial()) is not None:
         configs.append(trial.config)
@@ -117,7 +119,7 @@ def test_random_draws_are_seeded_and_shared_by_every_grid_point(tmp_path):
 
     limited = Sweep.model_validate(sampled_sweep(max_concurrent_trials=2))
     assert tune_search(limited, sweep_axes(limited)).search_alg.max_concurrent == 2
-    configs = tune_generated_configs(first)
+    configs = tune_generated_configs(first, tmp_path)
     assert len(configs) == 12
     for i, draw in enumerate(draws):
         block = configs[4 * i: 4 * i + 4]
@@ -126,12 +128,64 @@ def test_random_draws_are_seeded_and_shared_by_every_grid_point(tmp_path):
         assert all({k: c[k] for k in draw} == draw for c in block)
 
 
-def test_the_shipped_tuning_sweeps():
+def test_random_draws_follow_their_distributions_with_both_bounds_drawn():
+    """3,000 draws of the random searcher (random_configs, what the sweep runs) against
+    scipy.stats, not against Tune: Kolmogorov-Smirnov for uniform and loguniform, chi-square
+    against the pmf for the discrete kinds, whose draws are exactly their documented values
+    with both bounds drawn (randint's and qrandint's upper bounds are inclusive in the file,
+    also for q = 1, where Tune's own qrandint excludes it)."""
+    from scipy import stats
+
+    from lle_service.orchestration.sweep.search import random_configs
+
+    n = 3000
+    space = {"lle.lr_z": {"uniform": [1e-4, 1e-2]},
+             "sac.tau": {"loguniform": [1e-3, 5e-2]},
+             "lle.lambda_rec": {"quniform": [0.0, 1.0, 0.25]},
+             "lle.window": {"randint": [3, 7]},
+             "protocol.batch_size": {"qrandint": [16, 64, 16]},
+             "lle.n_max_z": {"qrandint": [1, 4, 1]}}
+    sweep = Sweep.model_validate({"name": "dists", "base": TINY_BASE, "max_trials": n,
+                                  "search": {"num_samples": n, "seed": 11, "space": space}})
+    assert len(sweep.grid_points()) == 1 and sweep.num_trials == n  # a valid space
+    draws = random_configs(sweep)
+    values = {path: np.array([d[path] for d in draws]) for path in space}
+
+    ks = {"lle.lr_z": stats.uniform(loc=1e-4, scale=1e-2 - 1e-4),
+          "sac.tau": stats.loguniform(1e-3, 5e-2)}
+    for path, reference in ks.items():
+        assert stats.kstest(values[path], reference.cdf).pvalue > 1e-3, path
+    # The test can tell them apart: the loguniform draws are not uniform on their range.
+    assert stats.kstest(values["sac.tau"], stats.uniform(loc=1e-3, scale=5e-2 - 1e-3).cdf
+                        ).pvalue < 1e-9
+
+    # quniform: U(low, high) rounded to the nearest multiple of q (the end values get the
+    # half-cells inside the range); the integer kinds: uniform over their allowed values.
+    support = np.arange(0.0, 1.0 + 1e-9, 0.25)
+    cell = stats.uniform(loc=0.0, scale=1.0)
+    discrete = {
+        "lle.lambda_rec": (support, cell.cdf(support + 0.125) - cell.cdf(support - 0.125)),
+        "lle.window": (np.arange(3, 8), stats.randint(3, 8).pmf(np.arange(3, 8))),
+        "protocol.batch_size": (np.array([16, 32, 48, 64]), stats.randint(1, 5).pmf([1, 2, 3, 4])),
+        "lle.n_max_z": (np.arange(1, 5), stats.randint(1, 5).pmf(np.arange(1, 5))),
+    }
+    for path, (allowed, pmf) in discrete.items():
+        counts = np.array([np.isclose(values[path], v, rtol=0, atol=1e-12).sum()
+                           for v in allowed])
+        assert counts.sum() == n, (path, sorted(set(values[path].tolist())))  # nothing else
+        assert counts[0] > 0 and counts[-1] > 0, (path, counts)  # both bounds drawn
+        assert math.isclose(pmf.sum(), 1.0)
+        assert stats.chisquare(counts, f_exp=pmf * n).pvalue > 1e-3, (path, counts)
+    for path in ("lle.window", "protocol.batch_size", "lle.n_max_z"):
+        assert all(type(d[path]) is int for d in draws), path
+
+
+def test_the_shipped_tuning_sweeps(tmp_path):
     """tune_sac_lift.yaml is fair: both methods run the same configurations (same space,
     same count, same seeds, same budget and scheduler); sensitivity_sampled.yaml samples the
     LLE settings of SAC-LLE alone."""
     tuning = load_config(CONFIGS / "tune_sac_lift.yaml", check_resources=False)
-    configs = tune_generated_configs(tuning)
+    configs = tune_generated_configs(tuning, tmp_path)
     paths = list(tuning.search.space)
     by_method = {m: sorted(json.dumps({p: c[p] for p in paths + ["seed"]}, sort_keys=True)
                            for c in configs if c["method"] == m) for m in ("sac", "sac_lle")}

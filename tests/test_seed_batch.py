@@ -373,3 +373,41 @@ def test_train_seeds_refuses_what_a_batch_cannot_run(tmp_path, capsys):
     assert main(["train", str(path), "--seeds", "0,1", "--no-tracking"]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("sac.num_env_runners: 1, but a batch of seeds") and "(--seeds)" in line
+
+
+def test_a_restored_batch_has_every_seeds_weights_moments_counters_and_buffers(tmp_path):
+    """get_state -> torch.save -> torch.load(weights_only=True) -> a fresh batch's set_state:
+    the stacked weights, each optimizer's per-seed moments and step counts, the counters,
+    the generators and (stored) the replay buffers come back exactly; without the buffers the
+    restored batch refills them with steps that do not count as env steps."""
+    exp = experiment("sac_lle", lle={"n_max_w": 5, "n_max_z": 6, "update_interval": 20})
+    algo = batched(exp, [3, 11])
+    for _ in range(3):
+        algo.train()
+    for with_buffers in (True, False):
+        path = tmp_path / f"state-{with_buffers}.pt"
+        torch.save(algo.get_state(with_buffers=with_buffers), path)
+        restored = batched(exp, [3, 11])
+        restored.set_state(torch.load(path, weights_only=True))
+        for i in range(2):
+            for name, value in algo.stack.state_of(i).items():
+                assert torch.equal(restored.stack.state_of(i)[name], value), name
+            assert vars(restored.counters[i]) == vars(algo.counters[i])
+        for (name, ours), (_, theirs) in zip(algo._named_optimizers(),
+                                             restored._named_optimizers()):
+            assert torch.equal(ours.steps, theirs.steps), name
+            assert all(torch.equal(a, b) for a, b in zip(ours.exp_avg_sq, theirs.exp_avg_sq))
+        assert [g.get_state().tolist() for g in restored.update_generators] == [
+            g.get_state().tolist() for g in algo.update_generators]
+        assert restored.num_updates == algo.num_updates and restored.env.env_steps == 100
+        if with_buffers:
+            assert len(restored.buffers[1]) == len(algo.buffers[1]) == 100
+            np.testing.assert_array_equal(restored.buffers[1].obs[:100], algo.buffers[1].obs[:100])
+        else:
+            assert len(restored.buffers[0]) == 0
+            results = restored.train()  # the refill (60 policy steps), then 20 cycles
+            assert restored.refilled_steps == 60
+            assert results[0]["env_runners"]["num_env_steps_sampled_lifetime"] == 120
+            assert restored.num_updates == algo.num_updates + 20
+        restored.stop()
+    algo.stop()

@@ -38,8 +38,9 @@ class StackedAdam:
         #: While every seed has stepped every time: the common count, one tensor per
         #: parameter as the fused kernel takes it (it increments them); None after a
         #: masked step, from when on the seeds step one by one.
+        # (On the parameters' device, where torch's fused kernel wants its step counts.)
         self._common: list[torch.Tensor] | None = [
-            torch.zeros((), dtype=torch.float32) for _ in self.params]
+            torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
 
     def zero_grad(self) -> None:
         for p in self.params:
@@ -76,7 +77,8 @@ class StackedAdam:
             for i in seeds:
                 self._adam([d[i] for d in data], [g[i] for g in grads],
                            [m[i] for m in self.exp_avg], [v[i] for v in self.exp_avg_sq],
-                           [torch.tensor(steps[i], dtype=torch.float32) for _ in data])
+                           [torch.tensor(steps[i], dtype=torch.float32, device=d.device)
+                            for d in data])
         self.steps += torch.tensor(mask_list, dtype=torch.float32)
 
     # ---- checkpoints -----------------------------------------------------------------
@@ -96,8 +98,8 @@ class StackedAdam:
                 target.copy_(value)
         self.steps.copy_(state["steps"])
         counts = self.steps.unique()
-        self._common = ([counts[0].clone() for _ in self.params] if len(counts) == 1
-                        else None)
+        self._common = ([counts[0].clone().to(p.device) for p in self.params]
+                        if len(counts) == 1 else None)
 
     def seed_state(self, index: int) -> dict[str, object]:
         """Seed ``index``'s moments and step count (copies)."""
