@@ -186,9 +186,11 @@ def test_restore_gets_module_optimizers_counters_and_buffer_only_if_stored(
         first = next(loop2.iterations())
         if store_buffer:  # continues exactly: 100 more env steps, 100 more updates
             assert (first["env_steps"], first["updates"]) == (500, 300)
-        else:  # refills learning_starts (200) policy steps without updating, then goes on
-            assert (first["env_steps"], first["updates"]) == (600, 200)
+        else:  # refills learning_starts (200) policy steps without updating, not counted
+            assert (first["env_steps"], first["updates"]) == (400, 200)
             assert len(restored.replay) == 200
+            second = next(loop2.iterations())  # then goes on, one update per env step
+            assert (second["env_steps"], second["updates"]) == (500, 300)
     finally:
         restored.stop()
 
